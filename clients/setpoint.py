@@ -114,6 +114,10 @@ def _send_and_ack(c: Client, args, env: bus.Envelope, payload: bytes, first_goal
         s = c.status(after=sent_at)
         if s.get("setpoint_id") == [env.src, env.seq]:
             break
+        refused = s.get("setpoint_refused")
+        if refused and refused["id"] == [env.src, env.seq]:  # e.g. outside the operating envelope
+            _emit(args, {"ok": False, "mode": s["mode"], "reason": refused["reason"]}, f"{args.verb}: REFUSED: {refused['reason']}")
+            return EXIT_REFUSED
     else:
         raise NoController(f"the controller did not acknowledge the setpoint within {c.timeout:g} s")
     if s["mode"] != "ACTIVE" or s.get("goal") is None or max(abs(a - b) for a, b in zip(s["goal"], first_goal)) > 1e-9:

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from service.envelope import Envelope
 from service.law import Gains
 from service.model import Damping, VesselModel
 
@@ -174,7 +175,7 @@ def load_vehicle(path: str | Path) -> Vehicle:
     )
 
 
-_DAEMON_SECTIONS = {"controller", "gains", "watchdog", "reference_model", "allocation", "rc", "status", "zenoh"}
+_DAEMON_SECTIONS = {"controller", "gains", "watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh"}
 _CONTROLLER_KEYS = {"rate_hz", "name", "vehicle", "nav_rate_hz", "output", "clock"}
 
 
@@ -242,6 +243,7 @@ class WatchdogConfig:
     overrun_limit: int  # this many consecutive missed deadlines make a fault
     max_sample_age_s: float  # samples whose timestamp is older (wall clock) are rejected
     transfer_s: float  # after a transition the output blends from the last command over this time
+    nav_rate_window_s: float  # the nav rate is counted over this window (vs the certificate's minimum)
 
 
 @dataclass(frozen=True)
@@ -289,6 +291,7 @@ class DaemonConfig:
     publish_reference: bool  # publish the reference each tick tracked (for recordings and plots)
     watchdog: WatchdogConfig
     reference_model: ReferenceModelConfig
+    envelope: Envelope
     allocation: AllocationConfig
     rc: RcConfig
     zenoh: ZenohConfig
@@ -323,6 +326,23 @@ def zenoh_section(path: Path, table: Any) -> ZenohConfig:
     return ZenohConfig(listen=_endpoints(z, "listen"), connect=_endpoints(z, "connect"), config_file=resolved)
 
 
+def _envelope(e: _Section, refm: ReferenceModelConfig, r: _Section) -> Envelope:
+    """[envelope]; the reference model's limits must lie within it (it never demands more)."""
+    e.check_keys({"home", "radius_m", "v_max", "a_max", "r_max_deg_s", "r_acc_max_deg_s2"})
+    home = e.array("home", (2,))
+    env = Envelope(home=(float(home[0]), float(home[1])), radius_m=e.number("radius_m", 0.0, 1e6, lo_open=True),
+                   v_max=e.number("v_max", 0.0, 20.0, lo_open=True), a_max=e.number("a_max", 0.0, 20.0, lo_open=True),
+                   r_max=math.radians(e.number("r_max_deg_s", 0.0, 360.0, lo_open=True)),
+                   r_acc_max=math.radians(e.number("r_acc_max_deg_s2", 0.0, 3600.0, lo_open=True)))
+    for key, mine, lim, unit in (("v_max", refm.v_max, env.v_max, 1.0), ("a_max", refm.a_max, env.a_max, 1.0),
+                                 ("r_max_deg_s", refm.r_max, env.r_max, math.degrees(1.0)),
+                                 ("r_acc_max_deg_s2", refm.r_acc_max, env.r_acc_max, math.degrees(1.0))):
+        if mine > lim * (1.0 + 1e-12):
+            raise r.error(key, f"must not exceed [envelope] {key} = {lim * unit:g} (the reference model must stay "
+                          f"inside the envelope), got {mine * unit:g}")
+    return env
+
+
 def load_daemon(path: str | Path) -> DaemonConfig:
     """Read and validate the daemon's file (configs/controller.toml): every section is required."""
     path = Path(path)
@@ -330,7 +350,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     doc.check_keys(_DAEMON_SECTIONS)
     ctl_sec = doc.sub("controller")
     ctl_sec.check_keys(_CONTROLLER_KEYS)
-    for section in ("watchdog", "reference_model", "allocation", "rc", "status", "zenoh"):
+    for section in ("watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh"):
         doc.get(section)
     controller = _controller_from(path, doc)
     vehicle_file = (path.parent / ctl_sec.string("vehicle")).resolve()
@@ -341,7 +361,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
 
     w = doc.sub("watchdog")
     w.check_keys({"nav_timeout_s", "guidance_timeout_s", "recovery_s", "failsafe_output", "failsafe_hold_s",
-                  "overrun_limit", "max_sample_age_s", "transfer_s"})
+                  "overrun_limit", "max_sample_age_s", "transfer_s", "nav_rate_window_s"})
     overrun_limit = w.number("overrun_limit", 1, 100_000)
     if overrun_limit != int(overrun_limit):
         raise w.error("overrun_limit", "must be a whole number")
@@ -354,6 +374,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         overrun_limit=int(overrun_limit),
         max_sample_age_s=w.number("max_sample_age_s", 0.0, 60.0, lo_open=True),
         transfer_s=w.number("transfer_s", 0.0, 10.0),
+        nav_rate_window_s=w.number("nav_rate_window_s", 0.0, 10.0, lo_open=True),
     )
     r = doc.sub("reference_model")
     r.check_keys({"omega", "zeta", "v_max", "a_max", "r_max_deg_s", "r_acc_max_deg_s2"})
@@ -365,6 +386,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         r_max=math.radians(r.number("r_max_deg_s", 0.0, 360.0, lo_open=True)),
         r_acc_max=math.radians(r.number("r_acc_max_deg_s2", 0.0, 3600.0, lo_open=True)),
     )
+    envelope = _envelope(doc.sub("envelope"), refm, r)
     a = doc.sub("allocation")
     a.check_keys({"mode", "priority", "antiwindup", "condition_after_s"})
     priority = a.get("priority")
@@ -391,6 +413,10 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     clock = _choice(ctl_sec, "clock", ("realtime", "lockstep"))
     if clock == "lockstep" and ctl_sec.number("nav_rate_hz", 1.0, 100_000.0) != controller.rate_hz:
         raise ctl_sec.error("nav_rate_hz", "must equal rate_hz with clock = \"lockstep\" (one tick per nav sample)")
+    nav_rate_hz = ctl_sec.number("nav_rate_hz", 1.0, 100_000.0)
+    if watchdog.nav_rate_window_s * nav_rate_hz < 5.0:
+        raise w.error("nav_rate_window_s", f"must hold at least 5 nav samples at nav_rate_hz {nav_rate_hz:g} "
+                      f"(>= {5.0 / nav_rate_hz:g} s), got {watchdog.nav_rate_window_s:g}")
     if not vehicle.thrusters:
         raise ConfigError(f"{vehicle_file}: thrusters: the daemon needs at least three [[thrusters]]")
     return DaemonConfig(
@@ -398,13 +424,14 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         name=name,
         vehicle=vehicle,
         controller=controller,
-        nav_rate_hz=ctl_sec.number("nav_rate_hz", 1.0, 100_000.0),
+        nav_rate_hz=nav_rate_hz,
         output=_choice(ctl_sec, "output", ("thrusters", "rc")),
         clock=clock,
         status_rate_hz=st.number("rate_hz", 0.1, 100.0),
         publish_reference=publish_reference,
         watchdog=watchdog,
         reference_model=refm,
+        envelope=envelope,
         allocation=alloc,
         rc=rc_cfg,
         zenoh=zenoh_section(path, doc.get("zenoh")),

@@ -26,6 +26,7 @@ from service import modes
 from service.allocation import Allocation, Allocator, allocate
 from service.bus import Goal, Nav, Path, ReferenceSample
 from service.config import WatchdogConfig
+from service.envelope import Envelope, limit
 from service.law import LawParams, integrate_z3, tracking_law
 from service.rc_map import RcMap, neutral, wrench_to_pwm
 from service.reference_model import RefModelParams, RefState
@@ -46,6 +47,8 @@ class CoreConfig:
     antiwindup: str  # "freeze" | "none"
     condition_ticks: int  # saturated this many ticks in a row before the reference waits for the vehicle
     rc: RcMap | None  # None: no RC output
+    envelope: Envelope  # the reference handed to the law is kept within its limits
+    min_nav_rate_hz: float  # the stability certificate's minimum; a slower nav stream -> FAILSAFE
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,7 @@ class Inputs:
     guidance: Freshness  # of streamed reference samples
     requests: tuple[tuple[int, str], ...] = ()  # (request id, "arm" | "disarm" | "hold")
     overrun: bool = False  # this tick started after its deadline + one period
+    nav_rate_hz: float | None = None  # measured nav rate (service.watchdog.RateWindow), None: not known yet
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,7 @@ class CoreState:
     setpoint_id: tuple[str, int] | None = None  # (src, seq) of the last setpoint acted on
     path: tuple | None = None  # timed waypoints (t, N, E, psi) being followed
     path_t0: float = 0.0  # the tick time the path was accepted
+    nav_slow_t: float = -math.inf  # the last tick the nav rate was below the certified minimum
 
 
 @dataclass(frozen=True)
@@ -140,13 +145,18 @@ def tick(state: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, Out
     now = inp.now
     transitions: list[modes.Transition] = []
     replies = []
-    nav_ok = inp.nav is not None and inp.nav_fresh.fresh(now, w.nav_timeout_s)
+    nav_fresh = inp.nav is not None and inp.nav_fresh.fresh(now, w.nav_timeout_s)
+    nav_slow = inp.nav_rate_hz is not None and inp.nav_rate_hz < cfg.min_nav_rate_hz
+    nav_ok = nav_fresh and not nav_slow
     s = replace(state, overruns=state.overruns.tick(inp.overrun))
+    if nav_slow:
+        s = replace(s, nav_slow_t=now)
 
     # 1. events
     for rid, cmd in inp.requests:
         if cmd == "arm" and s.mode == modes.STANDBY and not nav_ok:
-            replies.append((rid, False, "refused: navigation is not fresh"))
+            replies.append((rid, False, "refused: navigation is not fresh" if not nav_fresh else
+                            f"refused: navigation at {inp.nav_rate_hz:.0f} Hz, below the certified {cfg.min_nav_rate_hz:g} Hz"))
             continue
         if cmd == "arm" and s.mode in modes.ARMED:
             replies.append((rid, True, f"already armed ({s.mode})"))
@@ -162,11 +172,11 @@ def tick(state: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, Out
         replies.append((rid, True, f"{before} -> {s.mode}"))
     if s.mode in modes.ARMED:
         if not nav_ok:
-            s = _enter(s, "nav_lost", now, inp.nav, transitions)
+            s = _enter(s, "nav_lost" if not nav_fresh else "nav_slow", now, inp.nav, transitions)
         elif s.overruns.fault(w.overrun_limit):
             s = _enter(s, "overruns", now, inp.nav, transitions)
     elif s.mode == modes.FAILSAFE and nav_ok and s.overruns.run == 0:
-        if inp.nav_fresh.fresh_for(now, w.nav_timeout_s) >= w.recovery_s:
+        if min(inp.nav_fresh.fresh_for(now, w.nav_timeout_s), now - s.nav_slow_t) >= w.recovery_s:
             s = _enter(s, "recovered", now, inp.nav, transitions)
     sp = inp.setpoint
     if sp is not None and (sp.env.src, sp.env.seq) != s.setpoint_id:
@@ -211,6 +221,7 @@ def tick(state: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, Out
                 if goal != s.goal:
                     s = replace(s, goal=goal)
             ref = ref_step(s.ref or RefState.at_rest(inp.nav.eta), s.goal or inp.nav.eta, cfg.refm, cfg.dt, s.goal_speed)
+        ref = limit(ref, cfg.envelope)  # the law is never asked for more than the envelope
         o = tracking_law(inp.nav.eta, inp.nav.nu, ref.pos, ref.vel, ref.acc, s.z3, cfg.law)
         tau_c, hdz = o.tau_c, o.hdz
         k = 1.0 if w.transfer_s <= 0.0 else min(1.0, (now - s.transfer_t0) / w.transfer_s)
@@ -242,8 +253,11 @@ def tick(state: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, Out
     return s, Output(tau_c, alloc, pwm, hdz, s.ref, tuple(transitions), tuple(replies), integrating)
 
 
-def make_core_config(cfg, law: LawParams | None = None) -> CoreConfig:
-    """The tick's configuration from a validated `service.config.DaemonConfig`."""
+def make_core_config(cfg, law: LawParams | None = None, min_nav_rate_hz: float = 0.0) -> CoreConfig:
+    """The tick's configuration from a validated `service.config.DaemonConfig`.
+
+    min_nav_rate_hz: the stability certificate's minimum rate for these gains (0: unchecked).
+    """
     from service.allocation import make_allocator
     from service.law import make_params
 
@@ -258,4 +272,6 @@ def make_core_config(cfg, law: LawParams | None = None) -> CoreConfig:
         antiwindup=a.antiwindup,
         condition_ticks=max(1, int(round(a.condition_after_s * cfg.controller.rate_hz))),
         rc=RcMap(cfg.rc.tau_full, cfg.rc.deadband_us, cfg.rc.reverse) if cfg.output == "rc" else None,
+        envelope=cfg.envelope,
+        min_nav_rate_hz=min_nav_rate_hz,
     )

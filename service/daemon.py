@@ -31,6 +31,7 @@ import zenoh
 from service import bus, modes
 from service.config import ConfigError, DaemonConfig, gains_as_table, gains_with
 from service.core import CoreState, Inputs, make_core_config, tick
+from service.envelope import refusal
 from service.law import make_params
 from service.loop import TickLoop
 from service.sdnotify import Notifier
@@ -38,7 +39,7 @@ from service.stability import certify
 from service.stats import Window
 from service.runtime import configure_logging, stop_on_signals
 from service.transport import open_session
-from service.watchdog import Freshness
+from service.watchdog import Freshness, RateWindow
 
 log = logging.getLogger("phtrack.controller")
 LOG_BURST_S = 5.0  # a rejected-input reason is logged at most once per this period
@@ -74,14 +75,15 @@ class StartupError(RuntimeError):
     """The configuration is refused (e.g. the loop rate is below the stable minimum)."""
 
 
-def check_stability(cfg: DaemonConfig, gains=None) -> str:
+def check_stability(cfg: DaemonConfig, gains=None) -> tuple[str, int]:
     """Certify the sampled loop at the control rate and at the nav rate if slower.
 
-    Returns a one-line summary; raises StartupError naming the minimum stable rate.
+    Returns a one-line summary and the minimum stable rate (the nav rate the watchdog
+    demands); raises StartupError naming the minimum stable rate.
     """
     gains = gains if gains is not None else cfg.controller.gains
     rates = sorted({cfg.controller.rate_hz, min(cfg.controller.rate_hz, cfg.nav_rate_hz)})
-    parts = []
+    parts, min_hz = [], 0
     for rate in rates:
         c = certify(cfg.vehicle.model, gains, rate)
         if not c.stable:
@@ -90,7 +92,8 @@ def check_stability(cfg: DaemonConfig, gains=None) -> str:
                 f"{cfg.path}: unstable at {rate:g} Hz (spectral radius {c.spectral_radius:.4f}); "
                 f"these gains need at least {fmin} for the control and nav rates")
         parts.append(f"{rate:g} Hz: rho {c.spectral_radius:.5f}, min {c.min_stable_rate_hz} Hz")
-    return "; ".join(parts)
+        min_hz = c.min_stable_rate_hz or 0
+    return "; ".join(parts), min_hz
 
 
 class Controller:
@@ -98,7 +101,7 @@ class Controller:
         self.cfg = cfg
         self.keys = bus.Keys(cfg.name)
         self.notifier = notifier or Notifier()
-        self.core_cfg = make_core_config(cfg)
+        self.core_cfg = make_core_config(cfg, min_nav_rate_hz=check_stability(cfg)[1])
         self.gains = cfg.controller.gains
         self.state = CoreState()
         self.out = None
@@ -109,11 +112,13 @@ class Controller:
         # input state, owned by the tick thread
         self.nav: bus.Nav | None = None
         self.nav_fresh = Freshness()
+        self.nav_rate = RateWindow.over(cfg.watchdog.nav_rate_window_s)
         self.nav_gate = bus.Gate()
         self.setpoint = None
         self.setpoint_rx = -math.inf
         self.guidance = Freshness()
         self.sp_gate = bus.Gate()
+        self.setpoint_refused: tuple[str, int, str] | None = None  # (src, seq, reason) of the last refused
         self.rejected: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
         self._last_log: dict[tuple[str, str], float] = {}
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
@@ -158,11 +163,17 @@ class Controller:
             return False
         self.nav = nav
         self.nav_fresh = self.nav_fresh.received(t_rx, self.cfg.watchdog.nav_timeout_s)
+        self.nav_rate = self.nav_rate.received(t_rx)
         return True
 
     def on_setpoint(self, sample, t_rx: float) -> None:
         sp, self.sp_gate = self._admit("setpoint", bus.decode_setpoint, sample, self.sp_gate)
         if sp is not None:
+            why = refusal(sp, self.cfg.envelope)
+            if why is not None:  # refused whole: nothing changes, the reason goes out in the status
+                self.setpoint_refused = (sp.env.src, sp.env.seq, why)
+                self._reject("setpoint", "envelope", why)
+                return
             self.setpoint, self.setpoint_rx = sp, t_rx
             if isinstance(sp, bus.ReferenceSample):
                 self.guidance = self.guidance.received(t_rx, self.cfg.watchdog.guidance_timeout_s)
@@ -220,12 +231,12 @@ class Controller:
             if req.set is not None:
                 try:
                     new = gains_with(self.gains, req.set)
-                    summary = check_stability(self.cfg, new)
+                    summary, min_hz = check_stability(self.cfg, new)
                 except (ConfigError, StartupError) as e:
                     self._reject("params", "refused", str(e))
                     return self._reply(query, {"ok": False, "reason": str(e), "gains": gains_as_table(self.gains)})
                 # one reference swap: the next tick runs entirely on the new gains
-                self.core_cfg = replace(self.core_cfg, law=make_params(self.cfg.vehicle.model, new))
+                self.core_cfg = replace(self.core_cfg, law=make_params(self.cfg.vehicle.model, new), min_nav_rate_hz=min_hz)
                 self.gains = new
                 log.info("gains changed: %s (%s)", req.set, summary)
                 return self._reply(query, {"ok": True, "reason": f"applied; {summary}", "gains": gains_as_table(new)})
@@ -271,7 +282,8 @@ class Controller:
                 reqs.append(self._requests.get_nowait())
             except queue.Empty:
                 break
-        inp = Inputs(now, self.nav, self.nav_fresh, self.setpoint, self.setpoint_rx, self.guidance, tuple(reqs), overrun)
+        inp = Inputs(now, self.nav, self.nav_fresh, self.setpoint, self.setpoint_rx, self.guidance, tuple(reqs), overrun,
+                     self.nav_rate.rate(now))
         state, out = tick(self.state, inp, cfg)
         self.state, self.out = state, out
         nav_seq = inp.nav.env.seq if inp.nav is not None else -1
@@ -352,6 +364,10 @@ class Controller:
             "source": s.source,
             "goal": list(s.goal) if s.goal is not None else None,
             "setpoint_id": list(s.setpoint_id) if s.setpoint_id is not None else None,
+            "setpoint_refused": ({"id": list(self.setpoint_refused[:2]), "reason": self.setpoint_refused[2]}
+                                 if self.setpoint_refused is not None else None),
+            "nav_rate_hz": self.nav_rate.rate(self.vnow if self.lockstep else now),
+            "nav_rate_min_hz": self.core_cfg.min_nav_rate_hz,
         }
 
     def publish_status(self) -> None:
@@ -440,7 +456,7 @@ def main(config_path: str) -> int:
     configure_logging()
     try:
         cfg = load_daemon(config_path)
-        summary = check_stability(cfg)
+        summary, _ = check_stability(cfg)
     except (ConfigError, StartupError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -3,7 +3,7 @@
     STANDBY   disarmed, zero output (start state)
     ACTIVE    tracking the reference (goal through the reference model, or external samples)
     HOLD      station-keeping at the pose held when entered
-    FAILSAFE  a fault (nav lost, loop overruns): the configured safe output
+    FAILSAFE  a fault (nav lost or too slow, loop overruns): the configured safe output
     STOPPING  shutting down: zero output, terminal
 """
 
@@ -22,12 +22,14 @@ TRANSITIONS: dict[tuple[str, str], tuple[str, str]] = {
     (HOLD, "guidance_recovered"): (ACTIVE, "guidance fresh again"),
     (HOLD, "disarm"): (STANDBY, "disarmed"),
     (HOLD, "nav_lost"): (FAILSAFE, "navigation stale"),
+    (HOLD, "nav_slow"): (FAILSAFE, "navigation rate below the certified minimum"),
     (HOLD, "overruns"): (FAILSAFE, "run of deadline overruns"),
     (HOLD, "stop"): (STOPPING, "shutting down"),
     (ACTIVE, "hold"): (HOLD, "hold requested"),
     (ACTIVE, "guidance_lost"): (HOLD, "guidance stale"),
     (ACTIVE, "disarm"): (STANDBY, "disarmed"),
     (ACTIVE, "nav_lost"): (FAILSAFE, "navigation stale"),
+    (ACTIVE, "nav_slow"): (FAILSAFE, "navigation rate below the certified minimum"),
     (ACTIVE, "overruns"): (FAILSAFE, "run of deadline overruns"),
     (ACTIVE, "stop"): (STOPPING, "shutting down"),
     (HOLD, "hold"): (HOLD, "hold requested"),

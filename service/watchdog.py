@@ -44,3 +44,44 @@ class OverrunMonitor:
 
     def fault(self, limit: int) -> bool:
         return self.run >= limit
+
+
+@dataclass(frozen=True)
+class RateWindow:
+    """A stream's arrival rate: samples counted in `n` buckets of `bucket_s`, the rate over
+    the last n complete ones. None until the stream has been counted for a whole window.
+
+    Counting over a window (rather than averaging intervals) keeps one scheduling stall of
+    a few tens of ms from reading as a slow stream, while a real drop in rate is seen
+    within one window.
+    """
+
+    bucket_s: float
+    n: int = 8
+    index: int = 0  # bucket of counts[-1] (the current, incomplete one)
+    first: int | None = None  # bucket of the first sample
+    counts: tuple[int, ...] = ()
+
+    @staticmethod
+    def over(window_s: float, n: int = 8) -> "RateWindow":
+        return RateWindow(window_s / n, n, 0, None, (0,) * (n + 1))
+
+    def _at(self, i: int) -> tuple[int, ...]:
+        k = i - self.index
+        if k <= 0:
+            return self.counts
+        if k > self.n:
+            return (0,) * (self.n + 1)
+        return self.counts[k:] + (0,) * k
+
+    def received(self, t_rx: float) -> "RateWindow":
+        i = math.floor(t_rx / self.bucket_s)
+        c = self._at(i)
+        return RateWindow(self.bucket_s, self.n, max(i, self.index), i if self.first is None else self.first,
+                          c[:-1] + (c[-1] + 1,))
+
+    def rate(self, now: float) -> float | None:
+        i = math.floor(now / self.bucket_s)
+        if self.first is None or i - self.first < self.n:
+            return None
+        return sum(self._at(i)[:-1]) / (self.n * self.bucket_s)

@@ -99,7 +99,8 @@ class ScriptedPlant:
     """A nav source in the test process that follows the commanded wrench (RK4 at 1 kHz).
 
     Not the plant process of plant_sim: a scripted stand-in so the daemon's tests need no
-    other phtrack process. Publishes nav every `nav_period` while `running`.
+    other phtrack process. Publishes nav every `nav_period` (may be changed while it runs)
+    while `publishing` is set.
     """
 
     def __init__(self, b: Bus, nav_period: float = 0.001, current=(0.0, 0.0, 0.0)):
@@ -119,6 +120,8 @@ class ScriptedPlant:
         t0 = time.monotonic()
         k = 0
         while not self._stop.is_set():
+            if self.nav_period != dt:  # the rate was changed: a new schedule from now
+                dt, t0, k = self.nav_period, time.monotonic(), 0
             k += 1
             d = t0 + k * dt - time.monotonic()
             if d > 0:
