@@ -18,6 +18,7 @@ RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) pilot input; ArduSub's own safety stays
 
 from __future__ import annotations
 
+import collections
 import logging
 import math
 import sys
@@ -107,6 +108,8 @@ class Bridge:
         self.events: list[str] = []  # acks, refusals, STATUSTEXT (newest last)
         self.pwm = None
         self.pwm_rx = -math.inf
+        self.rc_gate = bus.Gate()
+        self.rejected: collections.Counter = collections.Counter()  # cmd/rc samples refused, by reason
         self.controller_mode = None
         self._last_arm_try = -math.inf
         self.acks: dict[int, tuple[int, float]] = {}  # command -> (result, monotonic time)
@@ -233,8 +236,14 @@ class Bridge:
                 return
             try:
                 rc = bus.decode_rc(s.payload.to_bytes())
-            except bus.BusError:
+            except bus.BusError as e:
+                self.rejected[e.reason] += 1
                 continue
+            ok, why, gate = self.rc_gate.admit(rc.env, time.time(), bus.MAX_COMMAND_AGE_S)
+            if not ok:  # stale, from the future, or a replay: never reaches the vehicle
+                self.rejected[why] += 1
+                continue
+            self.rc_gate = gate
             self.pwm, self.pwm_rx = rc.pwm, now
 
     def _follow_controller(self, now: float) -> None:
@@ -303,7 +312,7 @@ class Bridge:
                 "vehicle_armed": self.vehicle_armed, "vehicle_mode": self.vehicle_mode,
                 "rates_hz": {k: rate(v) for k, v in self.rates.items()},
                 "commands_fresh": now - self.pwm_rx <= self.cfg.command_timeout_s, "events": self.events[-5:],
-                "controller_mode": self.controller_mode}
+                "controller_mode": self.controller_mode, "rejected": dict(self.rejected)}
 
     def run(self) -> int:
         self.session = open_session(self.cfg.zenoh)

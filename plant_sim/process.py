@@ -41,7 +41,6 @@ from service.runtime import configure_logging, stop_on_signals
 from service.transport import open_session
 
 log = logging.getLogger("phtrack.sim")
-MAX_COMMAND_AGE_S = 0.5  # commands time-stamped older than this are rejected (wall clock)
 STATUS_PERIOD_S = 0.2
 
 
@@ -98,7 +97,7 @@ class Plant:
         except bus.BusError as e:
             self.rejected[e.reason] += 1
             return
-        ok, why, gate = self.gate.admit(cmd.env, time.time(), MAX_COMMAND_AGE_S)
+        ok, why, gate = self.gate.admit(cmd.env, time.time(), bus.MAX_COMMAND_AGE_S)
         if not ok:
             self.rejected[why] += 1
             return

@@ -50,10 +50,14 @@ def targets_from_normalised(m: ThrusterModel, u) -> tuple[float, ...]:
     return tuple((min(1.0, x) * hi if x >= 0.0 else max(-1.0, x) * -lo) for x, hi, lo in zip(u, m.f_max, m.f_min))
 
 
+SETTLED_N = 1e-6
+
+
 def lag(m: ThrusterModel, forces, targets, dt: float) -> tuple[float, ...]:
     """One step of the first-order lag f' = (target - f) / tau_s (exact for a held target)."""
     a = 1.0 - math.exp(-dt / m.tau_s) if m.tau_s > 0.0 else 1.0
-    return tuple(f + a * (t - f) for f, t in zip(forces, targets))
+    # within 1 uN of the target it is the target: a decay to zero ends at zero, not in denormals
+    return tuple(t if abs(t - f) * (1.0 - a) < SETTLED_N else f + a * (t - f) for f, t in zip(forces, targets))
 
 
 def wrench(m: ThrusterModel, forces) -> tuple[float, float, float]:

@@ -465,24 +465,38 @@ def _unpack_any(payload: bytes) -> tuple[dict, Envelope]:
 # ----------------------------------------------------------------------------- acceptance
 
 
+MAX_COMMAND_AGE_S = 0.5  # plant and bridge: commands stamped further than this from now are refused
+GATE_SOURCES = 16  # publisher instances whose sequence numbers a gate remembers
+
+
 @dataclass(frozen=True)
 class Gate:
-    """Per-topic acceptance of decoded samples: in order, and not too old.
+    """Per-topic acceptance of decoded samples: in order, not replayed, and not too old.
 
-    A sample is accepted when it comes from a new publisher instance (src changed: a
-    restarted plant starts its sequence again) or has a higher seq than the last accepted
-    one from the same instance, and its timestamp is no older than `max_age_s` against the
-    receiver's wall clock. Pure: returns (accepted?, reason, new gate).
+    A sample is accepted when its seq is higher than the last one accepted from the same
+    publisher instance (src) and its timestamp is within `max_age_s` of the receiver's
+    wall clock (either way). The high-water marks of the last GATE_SOURCES instances are
+    kept, so a replayed sample of an earlier instance (a restarted plant, an earlier CLI
+    call) is rejected too, while publishers that take turns (guidance and a CLI) are not.
+    Wall-clock stamps are only compared with each other, never used as durations: a clock
+    step loses the samples in flight at that moment, nothing more. Pure: returns
+    (accepted?, reason, new gate).
     """
 
-    src: str | None = None
-    seq: int = -1
+    marks: tuple[tuple[str, int], ...] = ()  # (src, highest seq accepted), newest first
 
     def admit(self, env: Envelope, now_wall: float, max_age_s: float) -> tuple[bool, str, "Gate"]:
         if now_wall - env.t > max_age_s:
             return False, "stale", self
         if env.t - now_wall > max_age_s:
             return False, "future", self
-        if env.src == self.src and env.seq <= self.seq:
-            return False, "out_of_order", self
-        return True, "", Gate(env.src, env.seq)
+        marks = self.marks
+        if marks and marks[0][0] == env.src:  # the usual case: the same publisher again
+            if env.seq <= marks[0][1]:
+                return False, "out_of_order", self
+            return True, "", Gate(((env.src, env.seq),) + marks[1:])
+        for src, seq in marks:
+            if src == env.src and env.seq <= seq:
+                return False, "out_of_order", self
+        rest = tuple(m for m in marks if m[0] != env.src)[:GATE_SOURCES - 1]
+        return True, "", Gate(((env.src, env.seq),) + rest)

@@ -100,8 +100,21 @@ def test_gate_order_age_and_restart():
     assert g.admit(bus.Envelope("a", 6, 99.0), 100.2, 0.5)[:2] == (False, "stale")
     assert g.admit(bus.Envelope("a", 6, 101.0), 100.2, 0.5)[:2] == (False, "future")
     ok, _, g2 = g.admit(bus.Envelope("b", 0, 100.2), 100.2, 0.5)  # a restarted publisher
-    assert ok and g2.src == "b" and g2.seq == 0
-    assert g.seq == 5  # the gate itself is unchanged: pure
+    assert ok and g2.marks == (("b", 0), ("a", 5))
+    assert g.marks == (("a", 5),)  # the gate itself is unchanged: pure
+    # a replay of the earlier instance is still out of order; its new samples are not
+    assert g2.admit(bus.Envelope("a", 5, 100.2), 100.2, 0.5)[:2] == (False, "out_of_order")
+    ok, _, g3 = g2.admit(bus.Envelope("a", 6, 100.2), 100.2, 0.5)
+    assert ok and g3.marks == (("a", 6), ("b", 0))
+
+
+def test_gate_remembers_a_bounded_number_of_sources():
+    g = bus.Gate()
+    for i in range(3 * bus.GATE_SOURCES):
+        ok, _, g = g.admit(bus.Envelope(f"cli-{i}", 1, 100.0), 100.0, 0.5)
+        assert ok
+    assert len(g.marks) == bus.GATE_SOURCES and g.marks[0] == (f"cli-{3 * bus.GATE_SOURCES - 1}", 1)
+    assert g.admit(bus.Envelope(f"cli-{3 * bus.GATE_SOURCES - 2}", 1, 100.0), 100.0, 0.5)[:2] == (False, "out_of_order")
 
 
 def test_keys():
