@@ -6,11 +6,13 @@ Each test gets its own loopback ports and vehicle name, so runs never cross-talk
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
-from clients.launch import Process, daemon_config, free_port, wait_for  # noqa: F401  (re-exported for tests)
+from clients.launch import Process, controller, daemon_config, free_port, sim, sim_config, wait_for
 from plant_sim.dynamics import plant_params, rk4_step
 from service import bus
 from service.config import ZenohConfig, load_vehicle
@@ -134,3 +136,52 @@ class ScriptedPlant:
     def stop(self):
         self._stop.set()
         self._thread.join(2)
+
+
+NAV_TIMEOUT = 0.1  # s: the SITL tests' nav timeout (a busy test machine can stall a Python plant for tens of ms)
+
+
+class Observer:
+    """The test's own session: reads daemon status and plant status."""
+
+    def __init__(self, name: str, ports: tuple[int, int]):
+        self.keys = bus.Keys(name)
+        self.session = open_session(ZenohConfig(listen=(), connect=tuple(f"tcp/127.0.0.1:{p}" for p in ports), config_file=None))
+        self.status: list[tuple[float, dict]] = []
+        self.sim: list[tuple[float, dict]] = []
+        self._subs = [
+            self.session.declare_subscriber(self.keys.status, lambda s: self.status.append((time.monotonic(), bus.decode_map(s.payload.to_bytes())))),
+            self.session.declare_subscriber(self.keys.sim_status, lambda s: self.sim.append((time.monotonic(), bus.decode_map(s.payload.to_bytes())))),
+        ]
+
+    def mode_after(self, mode: str, t0: float, timeout: float) -> tuple[float, dict]:
+        return wait_for(lambda: next(((t, s) for t, s in self.status if t >= t0 and s["mode"] == mode), None), timeout, f"mode {mode}")
+
+    def close(self):
+        self.session.close()
+
+
+class System:
+    def __init__(self, tmp_path, name: str, sim_overrides: dict | None = None):
+        sim_overrides = sim_overrides or {}
+        self.name, self.tmp = name, tmp_path
+        self.ctl, self.plant_port = free_port(), free_port()
+        self.daemon_cfg = daemon_config(tmp_path, name, self.ctl, self.plant_port, **{
+            "reference_model.omega": "1.5", "watchdog.nav_timeout_s": str(NAV_TIMEOUT)})
+        self.sim_cfg = sim_config(tmp_path, name, self.plant_port, self.ctl, **{
+            "disturbance.current_on_s": "0.0", "sim.command_timeout_s": "0.1", **sim_overrides})
+        self.daemon = controller(self.daemon_cfg)
+        self.plant = sim(self.sim_cfg)
+        self.obs = Observer(name, (self.ctl, self.plant_port))
+        wait_for(lambda: self.obs.status and self.obs.status[-1][1].get("nav_last_ms") is not None, 30,
+                 "the daemon to hear the plant")
+
+    def cli(self, *args, timeout=60):
+        return subprocess.run([sys.executable, "-m", "service.cli", "setpoint", args[0], "--vehicle", self.name,
+                               "--connect", f"tcp/127.0.0.1:{self.ctl}", "--connect", f"tcp/127.0.0.1:{self.plant_port}",
+                               *args[1:]], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+    def close(self):
+        self.plant.stop()
+        self.daemon.stop()
+        self.obs.close()
