@@ -32,7 +32,7 @@ import zenoh
 
 from clients.ardusub import MODES, BootClock, manual_control, nav_from_mavlink, rc_override, rc_release
 from service import bus
-from service.config import ConfigError, ZenohConfig, _read, _Section, zenoh_section
+from service.config import ConfigError, Section, ZenohConfig, choice, read_toml, zenoh_section
 from service.runtime import configure_logging
 from service.transport import open_session
 
@@ -58,17 +58,13 @@ class BridgeConfig:
 
 def load_bridge(path: str | Path) -> BridgeConfig:
     path = Path(path)
-    doc = _Section(path, "", _read(path))
+    doc = Section(path, "", read_toml(path))
     doc.check_keys({"bridge", "zenoh"})
     b = doc.sub("bridge")
     b.check_keys({"name", "source_system", "telemetry_hz", "command", "command_rate_hz", "command_timeout_s",
                   "release_after_s", "heartbeat_timeout_s", "arm_with_controller", "mode"})
-    command = b.get("command")
-    if command not in ("rc", "manual"):
-        raise b.error("command", f"must be one of rc, manual, got {command!r}")
-    mode = b.get("mode")
-    if mode not in MODES:
-        raise b.error("mode", f"must be one of {', '.join(MODES)}, got {mode!r}")
+    command = choice(b, "command", ("rc", "manual"))
+    mode = choice(b, "mode", tuple(MODES))
     arm = b.get("arm_with_controller")
     if not isinstance(arm, bool):
         raise b.error("arm_with_controller", "must be true or false")

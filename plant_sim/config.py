@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from plant_sim.disturbance import DisturbanceConfig
-from service.config import Vehicle, ZenohConfig, _read, _Section, load_vehicle, zenoh_section
+from service.config import Section, Vehicle, choice, ZenohConfig, load_vehicle, read_toml, zenoh_section
 
 
 @dataclass(frozen=True)
@@ -40,14 +40,12 @@ class SimConfig:
 
 def load_sim(path: str | Path) -> SimConfig:
     path = Path(path)
-    doc = _Section(path, "", _read(path))
+    doc = Section(path, "", read_toml(path))
     doc.check_keys({"sim", "nav", "disturbance", "zenoh"})
     s = doc.sub("sim")
     s.check_keys({"name", "vehicle", "step_hz", "command", "command_timeout_s", "thruster_tau_s", "mass_scale",
                   "damping_scale", "seed", "start"})
-    command = s.get("command")
-    if command not in ("wrench", "thrusters"):
-        raise s.error("command", f"must be one of wrench, thrusters, got {command!r}")
+    command = choice(s, "command", ("wrench", "thrusters"))
     seed = s.number("seed", 0, 2**31)
     if seed != int(seed):
         raise s.error("seed", "must be a whole number")

@@ -53,7 +53,7 @@ class ControllerConfig:
     path: Path
 
 
-class _Section:
+class Section:
     """A TOML table with the file and section name attached, for error messages."""
 
     def __init__(self, path: Path, name: str, table: Any):
@@ -76,8 +76,8 @@ class _Section:
             raise self.error(key, "missing")
         return self.table[key]
 
-    def sub(self, key: str) -> "_Section":
-        return _Section(self.path, f"{self.name}.{key}" if self.name else key, self.get(key))
+    def sub(self, key: str) -> "Section":
+        return Section(self.path, f"{self.name}.{key}" if self.name else key, self.get(key))
 
     def string(self, key: str) -> str:
         value = self.get(key)
@@ -125,7 +125,7 @@ class _Section:
         return Damping(linear=linear, speed=speed)
 
 
-def _read(path: Path) -> dict:
+def read_toml(path: Path) -> dict:
     try:
         with path.open("rb") as f:
             return tomllib.load(f)
@@ -138,7 +138,7 @@ def _read(path: Path) -> dict:
 def load_vehicle(path: str | Path) -> Vehicle:
     """Read and validate a vehicle file (configs/vehicles/*.toml)."""
     path = Path(path)
-    doc = _Section(path, "", _read(path))
+    doc = Section(path, "", read_toml(path))
     doc.check_keys({"vehicle", "model", "thrusters"})
     head = doc.sub("vehicle")
     head.check_keys({"name", "source"})
@@ -154,7 +154,7 @@ def load_vehicle(path: str | Path) -> Vehicle:
     if not isinstance(raw, list):
         raise doc.error("thrusters", "must be an array of tables [[thrusters]]")
     for i, t in enumerate(raw):
-        sec = _Section(path, f"thrusters #{i + 1}", t)
+        sec = Section(path, f"thrusters #{i + 1}", t)
         sec.check_keys({"name", "x", "y", "angle_deg", "max_forward_n", "max_reverse_n"})
         thrusters.append(
             Thruster(
@@ -185,19 +185,19 @@ def load_controller(path: str | Path) -> ControllerConfig:
     The daemon's file (`load_daemon`) has more sections; they are checked there, not here.
     """
     path = Path(path)
-    doc = _Section(path, "", _read(path))
+    doc = Section(path, "", read_toml(path))
     doc.check_keys(_DAEMON_SECTIONS)
     doc.sub("controller").check_keys(_CONTROLLER_KEYS)
     return _controller_from(path, doc)
 
 
-def _controller_from(path: Path, doc: _Section) -> ControllerConfig:
+def _controller_from(path: Path, doc: Section) -> ControllerConfig:
     ctl = doc.sub("controller")
     gains = _gains(doc.sub("gains"))
     return ControllerConfig(rate_hz=ctl.number("rate_hz", 1.0, 100_000.0), gains=gains, path=path)
 
 
-def _gains(g: _Section) -> Gains:
+def _gains(g: Section) -> Gains:
     g.check_keys({"K2", "K3", "D2", "D3", "Dd"})
     dd = g.sub("Dd")
     dd.check_keys({"linear", "speed"})
@@ -227,7 +227,7 @@ def gains_with(base: Gains, changes: dict, where: str = "params") -> Gains:
     t = {**gains_as_table(base), **changes}
     table = {"K2": t["K2"], "K3": t["K3"], "D2": t["D2"], "D3": t["D3"],
              "Dd": {"linear": t["Dd_linear"], "speed": t["Dd_speed"]}}
-    return _gains(_Section(Path(where), "gains", table))
+    return _gains(Section(Path(where), "gains", table))
 
 
 # ----------------------------------------------------------------------------- the daemon
@@ -297,14 +297,14 @@ class DaemonConfig:
     zenoh: ZenohConfig
 
 
-def _choice(sec: _Section, key: str, allowed: tuple[str, ...]) -> str:
+def choice(sec: Section, key: str, allowed: tuple[str, ...]) -> str:
     value = sec.get(key)
     if value not in allowed:
         raise sec.error(key, f"must be one of {', '.join(allowed)}, got {value!r}")
     return value
 
 
-def _endpoints(sec: _Section, key: str) -> tuple[str, ...]:
+def _endpoints(sec: Section, key: str) -> tuple[str, ...]:
     value = sec.get(key)
     if not isinstance(value, list) or not all(isinstance(e, str) and "/" in e for e in value):
         raise sec.error(key, f"must be a list of Zenoh endpoints like 'tcp/127.0.0.1:7447', got {value!r}")
@@ -313,7 +313,7 @@ def _endpoints(sec: _Section, key: str) -> tuple[str, ...]:
 
 def zenoh_section(path: Path, table: Any) -> ZenohConfig:
     """The [zenoh] section shared by every phtrack process."""
-    z = _Section(path, "zenoh", table)
+    z = Section(path, "zenoh", table)
     z.check_keys({"listen", "connect", "config_file"})
     cfg_file = z.table.get("config_file", "")
     if not isinstance(cfg_file, str):
@@ -326,7 +326,7 @@ def zenoh_section(path: Path, table: Any) -> ZenohConfig:
     return ZenohConfig(listen=_endpoints(z, "listen"), connect=_endpoints(z, "connect"), config_file=resolved)
 
 
-def _envelope(e: _Section, refm: ReferenceModelConfig, r: _Section) -> Envelope:
+def _envelope(e: Section, refm: ReferenceModelConfig, r: Section) -> Envelope:
     """[envelope]; the reference model's limits must lie within it (it never demands more)."""
     e.check_keys({"home", "radius_m", "v_max", "a_max", "r_max_deg_s", "r_acc_max_deg_s2"})
     home = e.array("home", (2,))
@@ -346,7 +346,7 @@ def _envelope(e: _Section, refm: ReferenceModelConfig, r: _Section) -> Envelope:
 def load_daemon(path: str | Path) -> DaemonConfig:
     """Read and validate the daemon's file (configs/controller.toml): every section is required."""
     path = Path(path)
-    doc = _Section(path, "", _read(path))
+    doc = Section(path, "", read_toml(path))
     doc.check_keys(_DAEMON_SECTIONS)
     ctl_sec = doc.sub("controller")
     ctl_sec.check_keys(_CONTROLLER_KEYS)
@@ -369,7 +369,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         nav_timeout_s=w.number("nav_timeout_s", 0.0, 10.0, lo_open=True),
         guidance_timeout_s=w.number("guidance_timeout_s", 0.0, 60.0, lo_open=True),
         recovery_s=w.number("recovery_s", 0.0, 60.0),
-        failsafe_output=_choice(w, "failsafe_output", ("zero", "hold")),
+        failsafe_output=choice(w, "failsafe_output", ("zero", "hold")),
         failsafe_hold_s=w.number("failsafe_hold_s", 0.0, 60.0),
         overrun_limit=int(overrun_limit),
         max_sample_age_s=w.number("max_sample_age_s", 0.0, 60.0, lo_open=True),
@@ -392,8 +392,8 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     priority = a.get("priority")
     if not isinstance(priority, list) or sorted(priority) != ["surge", "sway", "yaw"]:
         raise a.error("priority", f"must order surge, sway and yaw, each once, got {priority!r}")
-    alloc = AllocationConfig(mode=_choice(a, "mode", ("direction", "priority")), priority=tuple(priority),
-                             antiwindup=_choice(a, "antiwindup", ("freeze", "none")),
+    alloc = AllocationConfig(mode=choice(a, "mode", ("direction", "priority")), priority=tuple(priority),
+                             antiwindup=choice(a, "antiwindup", ("freeze", "none")),
                              condition_after_s=a.number("condition_after_s", 0.0, 10.0))
     rc = doc.sub("rc")
     rc.check_keys({"tau_full", "deadband_us", "reverse"})
@@ -410,7 +410,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     publish_reference = st.get("publish_reference")
     if not isinstance(publish_reference, bool):
         raise st.error("publish_reference", f"must be true or false, got {publish_reference!r}")
-    clock = _choice(ctl_sec, "clock", ("realtime", "lockstep"))
+    clock = choice(ctl_sec, "clock", ("realtime", "lockstep"))
     if clock == "lockstep" and ctl_sec.number("nav_rate_hz", 1.0, 100_000.0) != controller.rate_hz:
         raise ctl_sec.error("nav_rate_hz", "must equal rate_hz with clock = \"lockstep\" (one tick per nav sample)")
     nav_rate_hz = ctl_sec.number("nav_rate_hz", 1.0, 100_000.0)
@@ -425,7 +425,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         vehicle=vehicle,
         controller=controller,
         nav_rate_hz=nav_rate_hz,
-        output=_choice(ctl_sec, "output", ("thrusters", "rc")),
+        output=choice(ctl_sec, "output", ("thrusters", "rc")),
         clock=clock,
         status_rate_hz=st.number("rate_hz", 0.1, 100.0),
         publish_reference=publish_reference,
