@@ -105,6 +105,8 @@ class Bridge:
         self.pwm = None
         self.pwm_rx = -math.inf
         self.rc_gate = bus.Gate()
+        self.control_gate = bus.Gate()  # bridge/control queries: fresh and in order, or refused
+        self._control_lock = threading.Lock()
         self.rejected: collections.Counter = collections.Counter()  # cmd/rc samples refused, by reason
         self.controller_mode = None
         self._last_arm_try = -math.inf
@@ -280,14 +282,19 @@ class Bridge:
 
     def on_control(self, query) -> None:
         try:
-            cmd = bus.decode_map(query.payload.to_bytes() if query.payload is not None else b"").get("cmd")
-        except bus.BusError:
-            cmd = None
-        if cmd not in ("arm", "disarm"):
-            ok, reason = False, "expected {cmd: arm | disarm}"
+            req = bus.decode_bridge_control(query.payload.to_bytes() if query.payload is not None else b"")
+            with self._control_lock:
+                admitted, why, gate = self.control_gate.admit(req.env, time.time(), bus.MAX_COMMAND_AGE_S)
+                if admitted:
+                    self.control_gate = gate
+        except bus.BusError as e:
+            req, admitted, why = None, False, f"{e.reason}: {e.detail}"
+        if not admitted:  # malformed, stale or replayed: the vehicle is not touched
+            self.rejected[f"control {why.split(':')[0]}"] += 1
+            ok, reason = False, f"rejected ({why}); expected {{cmd: arm | disarm}}, fresh and in order"
         else:
-            ok, reason = self.arm(cmd == "arm")
-            self._event(f"{cmd} requested: {'ok' if ok else 'REFUSED'}: {reason}")
+            ok, reason = self.arm(req.cmd == "arm")
+            self._event(f"{req.cmd} requested: {'ok' if ok else 'REFUSED'}: {reason}")
         query.reply(query.key_expr, bus.pack({**bus.envelope(self.src, self._next(), time.time()), "ok": ok, "reason": reason}))
 
     # ------------------------------------------------------------------ run

@@ -446,11 +446,6 @@ def decode_params_request(payload: bytes) -> ParamsRequest:
 
 def decode_map(payload: bytes) -> dict:
     """Any enveloped message as a plain map (status, replies): for clients and recorders."""
-    raw, _ = _unpack_any(payload)
-    return raw
-
-
-def _unpack_any(payload: bytes) -> tuple[dict, Envelope]:
     if not isinstance(payload, (bytes, bytearray, memoryview)) or len(payload) > 64 * MAX_PAYLOAD_BYTES:
         raise BusError("oversize", "payload too large")
     try:
@@ -459,7 +454,13 @@ def _unpack_any(payload: bytes) -> tuple[dict, Envelope]:
         raise BusError("malformed", f"not msgpack: {type(e).__name__}") from None
     if not isinstance(raw, dict) or raw.get("v") != SCHEMA_VERSION:
         raise BusError("version", "not a phtrack message of this schema version")
-    return raw, Envelope(str(raw.get("src")), int(raw.get("seq", 0)), float(raw.get("t", 0.0)))
+    return raw
+
+
+def decode_bridge_control(payload: bytes) -> ControlRequest:
+    """The controller's request to the MAVLink bridge: arm or disarm the vehicle."""
+    raw, env = _unpack(payload, ("cmd",))
+    return ControlRequest(env, _str(raw["cmd"], "cmd", ("arm", "disarm")))
 
 
 # ----------------------------------------------------------------------------- acceptance

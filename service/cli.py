@@ -193,6 +193,9 @@ def build_parser() -> argparse.ArgumentParser:
     from clients.identify import add_parser as add_identify
 
     add_identify(sub)
+    from clients.fuzz import add_parser as add_fuzz
+
+    add_fuzz(sub)
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["core", "daemon"])

@@ -120,6 +120,9 @@ class Controller:
         self.sp_gate = bus.Gate()
         self.setpoint_refused: tuple[str, int, str] | None = None  # (src, seq, reason) of the last refused
         self.rejected: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
+        self._rejected_lock = threading.Lock()
+        self.request_gates = {"control": bus.Gate(), "params": bus.Gate()}  # stale or replayed queries are refused
+        self._request_lock = threading.Lock()
         self._last_log: dict[tuple[str, str], float] = {}
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._pending: dict[int, list] = {}
@@ -138,7 +141,8 @@ class Controller:
     # ------------------------------------------------------------------ input callbacks
 
     def _reject(self, topic: str, reason: str, detail: str) -> None:
-        self.rejected[topic][reason] += 1
+        with self._rejected_lock:  # the tick thread and Zenoh's query threads both count
+            self.rejected[topic][reason] += 1
         now = time.monotonic()
         if now - self._last_log.get((topic, reason), -math.inf) >= LOG_BURST_S:
             self._last_log[(topic, reason)] = now
@@ -156,6 +160,16 @@ class Controller:
             self._reject(topic, why, f"seq {msg.env.seq} from {msg.env.src}")
             return None, gate
         return msg, new_gate
+
+    def _admit_request(self, topic: str, env: bus.Envelope) -> str:
+        """The order/age gate for a control or params query ('' if it passes); Zenoh's threads call this."""
+        with self._request_lock:
+            ok, why, gate = self.request_gates[topic].admit(env, time.time(), self.cfg.watchdog.max_sample_age_s)
+            if ok:
+                self.request_gates[topic] = gate
+                return ""
+        self._reject(topic, why, f"seq {env.seq} from {env.src}")
+        return f"{why} request (seq {env.seq} from {env.src})"
 
     def on_nav(self, sample, t_rx: float) -> bool:
         nav, self.nav_gate = self._admit("nav", bus.decode_nav, sample, self.nav_gate)
@@ -191,6 +205,9 @@ class Controller:
         except bus.BusError as e:
             self._reject("control", e.reason, e.detail)
             return self._reply(query, {"ok": False, "reason": f"rejected: {e}", "mode": self.state.mode})
+        why = self._admit_request("control", req.env)
+        if why:
+            return self._reply(query, {"ok": False, "reason": f"rejected: {why}", "mode": self.state.mode})
         if req.cmd in ("arm", "disarm") and self.core_cfg.rc is not None:
             # a vehicle behind a MAVLink bridge arms first; its refusal is ours
             verdict = self._ask_bridge(req.cmd)
@@ -228,6 +245,9 @@ class Controller:
             except bus.BusError as e:
                 self._reject("params", e.reason, e.detail)
                 return self._reply(query, {"ok": False, "reason": f"rejected: {e}", "gains": gains_as_table(self.gains)})
+            why = self._admit_request("params", req.env)
+            if why:
+                return self._reply(query, {"ok": False, "reason": f"rejected: {why}", "gains": gains_as_table(self.gains)})
             if req.set is not None:
                 try:
                     new = gains_with(self.gains, req.set)
@@ -352,7 +372,7 @@ class Controller:
             "nav_age_ms": self.nav_age.summary(1e3),
             "nav_last_ms": (now - self.nav_fresh.last_rx) * 1e3 if self.nav is not None else None,
             "setpoint_age_ms": (now - self.setpoint_rx) * 1e3 if self.setpoint is not None else None,
-            "rejected": {k: dict(v) for k, v in self.rejected.items()},
+            "rejected": self._rejected_snapshot(),
             "hdz": out.hdz if out else 0.0,
             "tau_c": list(out.tau_c) if out else [0.0, 0.0, 0.0],
             "tau": list(out.alloc.tau) if out else [0.0, 0.0, 0.0],
@@ -369,6 +389,10 @@ class Controller:
             "nav_rate_hz": self.nav_rate.rate(self.vnow if self.lockstep else now),
             "nav_rate_min_hz": self.core_cfg.min_nav_rate_hz,
         }
+
+    def _rejected_snapshot(self) -> dict:
+        with self._rejected_lock:
+            return {k: dict(v) for k, v in self.rejected.items()}
 
     def publish_status(self) -> None:
         try:

@@ -13,7 +13,7 @@ from service import bus
 
 ENV = bus.Envelope("node-1", 7, 1.7e9)
 DECODERS = [bus.decode_nav, bus.decode_setpoint, bus.decode_wrench, bus.decode_thrusters, bus.decode_rc,
-            bus.decode_control, bus.decode_params_request]
+            bus.decode_control, bus.decode_params_request, bus.decode_bridge_control, bus.decode_map]
 
 
 def test_round_trips():

@@ -1,0 +1,169 @@
+"""Bad input that cannot hurt, live: while the daemon tracks in SITL (the real daemon and the
+real plant, real time), `phtrack fuzz` floods every key the daemon listens on (nav,
+setpoint, control, params) with invalid payloads for 60 s at 2000 per second.
+
+Pass, all of it measured on the running processes:
+- the loop keeps its rate (ticks per second within 2 % of 1 kHz, missed deadlines < 2 %);
+- every command on the bus (cmd/wrench, cmd/thrusters) decodes, is finite and is within
+  what the thrusters can give;
+- the daemon never leaves ACTIVE/HOLD; the tracking error's p95 stays within twice (+1 mm)
+  what it is in the 15 s before the fuzzer starts, and its maximum < 25 mm;
+- the daemon's reject counters grow by exactly what the fuzzer sent, key by key;
+- its RSS does not grow: < 3 MiB between 20 s in and the end (Python's allocator and
+  Zenoh's buffers settle in the first seconds).
+The generator itself is checked first, without a bus: each payload it makes is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+
+from clients.fuzz import payload_for
+from clients.launch import Process, wait_for
+from service import bus
+from service.config import ConfigError, gains_with, load_daemon
+from service.envelope import refusal
+from sitl import System
+
+from conftest import ROOT
+
+SECONDS = 60.0
+BASELINE_S = 15.0
+RATE = 2000.0
+
+
+def test_every_generated_payload_is_refused():
+    d = load_daemon(ROOT / "configs" / "controller.toml")
+    rng = random.Random(7)
+    decode = {"nav": bus.decode_nav, "setpoint": bus.decode_setpoint, "control": bus.decode_control,
+              "params": bus.decode_params_request}
+    kinds: dict[str, set] = {k: set() for k in decode}
+    for i in range(20000):
+        key = ("nav", "setpoint", "control", "params")[i % 4]
+        now = 1000.0 + i * 1e-3
+        payload, what = payload_for(key, rng, now, [])
+        kinds[key].add(what)
+        try:
+            msg = decode[key](payload)
+        except bus.BusError:
+            continue
+        # decoded: then the gate's age check, the envelope or the gain checks refuse it
+        age_ok = abs(now - msg.env.t) <= d.watchdog.max_sample_age_s
+        if key == "setpoint" and age_ok:
+            assert refusal(msg, d.envelope) is not None, payload
+        elif key == "params" and age_ok:
+            try:
+                gains_with(d.controller.gains, msg.set)
+            except ConfigError:
+                continue
+            raise AssertionError(f"valid params from the fuzzer: {msg}")
+        else:
+            assert not age_ok, (key, what, msg)
+    assert {"bytes", "msgpack", "version", "timestamp", "src", "seq", "missing", "extra", "field"} <= kinds["nav"]
+    assert "envelope" in kinds["setpoint"]
+
+
+def _wrench_bound(vehicle) -> tuple[float, float, float]:
+    """|tau_i| no thruster set within its limits can exceed."""
+    b = [0.0, 0.0, 0.0]
+    for t in vehicle.thrusters:
+        f = max(t.max_forward_n, t.max_reverse_n)
+        c, s = math.cos(t.angle), math.sin(t.angle)
+        for i, k in enumerate((c, s, t.x * s - t.y * c)):
+            b[i] += abs(k) * f
+    return tuple(x * (1 + 1e-9) for x in b)  # type: ignore[return-value]
+
+
+def _rss_kib(pid: int) -> int:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    raise AssertionError("no VmRSS")
+
+
+def _rejected(status: dict) -> dict[str, int]:
+    return {k: sum(v.values()) for k, v in status["rejected"].items()}
+
+
+def test_live_fuzz_while_tracking(tmp_path):
+    s = System(tmp_path, f"fz{int(time.monotonic() * 1000) % 10**6}")
+    bound = _wrench_bound(load_daemon(s.daemon_cfg).vehicle)
+    commands = {"wrench": 0, "thrusters": 0}
+    bad: list = []
+
+    def on_wrench(sample):
+        try:
+            w = bus.decode_wrench(sample.payload.to_bytes())
+            if not all(abs(x) <= b for x, b in zip(w.tau, bound)):
+                bad.append(("wrench out of range", w.tau))
+        except bus.BusError as e:
+            bad.append(("wrench", str(e)))
+        commands["wrench"] += 1
+
+    def on_thrusters(sample):
+        try:
+            bus.decode_thrusters(sample.payload.to_bytes())  # finite and within [-1, 1], or it raises
+        except bus.BusError as e:
+            bad.append(("thrusters", str(e)))
+        commands["thrusters"] += 1
+
+    subs = [s.obs.session.declare_subscriber(s.obs.keys.cmd_wrench, on_wrench),
+            s.obs.session.declare_subscriber(s.obs.keys.cmd_thrusters, on_thrusters)]
+    fuzz = None
+    try:
+        assert s.cli("arm").returncode == 0
+        assert s.cli("goto", "1", "0", "0", "--wait", "--tolerance", "0.05").returncode == 0
+        assert s.cli("goto", "60", "3", "20").returncode == 0  # moving at 0.5 m/s for the whole run
+        time.sleep(5.0)  # up to speed
+        t_base = time.monotonic()
+        time.sleep(BASELINE_S)  # the tracking error without the fuzzer, for comparison
+        t_start = time.monotonic()
+        before = wait_for(lambda: next((st for t, st in s.obs.status if t > t_start), None), 2.0, "a status")
+        fuzz = Process(["fuzz", "--vehicle", s.name, "--connect", f"tcp/127.0.0.1:{s.ctl}",
+                        "--seconds", str(SECONDS), "--rate", str(RATE), "--seed", "3"])
+        rss = []  # (s since start, KiB), sampled once a second while the fuzzer runs
+        while fuzz.proc.poll() is None and time.monotonic() - t_start < SECONDS + 30:
+            rss.append((time.monotonic() - t_start, _rss_kib(s.daemon.proc.pid)))
+            time.sleep(1.0)
+        assert fuzz.proc.wait(10) == 0, fuzz.output()
+        summary = json.loads(fuzz.lines[-1])
+        t_end = time.monotonic()
+        after = wait_for(lambda: next((st for t, st in s.obs.status if t > t_end + 0.3), None), 3.0, "a status after")
+    finally:
+        if fuzz is not None:
+            fuzz.stop()
+        for sub in subs:
+            sub.undeclare()
+        s.close()
+
+    during = [st for t, st in s.obs.status if t_start <= t <= t_end]
+    assert {st["mode"] for st in during} <= {"ACTIVE", "HOLD"}, {(st["mode"], st["reason"]) for st in during}
+    # the loop's rate
+    span = after["uptime_s"] - before["uptime_s"]
+    ticks = after["ticks"] - before["ticks"]
+    missed = after["missed_deadlines"] - before["missed_deadlines"]
+    assert abs(ticks / span - 1000.0) < 20.0 and missed / ticks < 0.02, (ticks / span, missed / ticks)
+    # commands
+    assert not bad, bad[:5]
+    assert commands["wrench"] > 0.9 * 1000 * SECONDS and commands["thrusters"] > 0.9 * 1000 * SECONDS
+    # tracking
+    # tracking: the error (nav pose - reference, at 5 Hz) as without the fuzzer. Its spikes are
+    # the pose moving on (0.5 m/s) while a sample waits out a scheduling stall of this 2-core box.
+    base = sorted(math.hypot(*st["error"][:2]) for t, st in s.obs.status if t_base <= t < t_start and st["error"])
+    fuzzed = sorted(math.hypot(*st["error"][:2]) for st in during if st["error"])
+    p95_base, p95, err = base[int(0.95 * len(base))], fuzzed[int(0.95 * len(fuzzed))], fuzzed[-1]
+    assert p95 <= 2.0 * p95_base + 0.001 and err < 0.025, (p95_base, p95, err)
+    # the counters account for every payload
+    grew = {k: _rejected(after).get(k, 0) - _rejected(before).get(k, 0) for k in summary["sent_per_key"]}
+    assert grew == summary["sent_per_key"], (grew, summary["sent_per_key"])
+    # memory
+    settled = [kib for t, kib in rss if t >= 20.0]
+    growth = max(settled) - settled[0]
+    assert growth < 3 * 1024, rss
+    print(f"\nfuzz: {summary['payloads']} payloads in {summary['seconds']:.1f} s ({summary['rate_hz']:.0f}/s) "
+          f"{summary['sent_per_key']}; commands {commands}; loop {ticks / span:.1f} Hz, missed {missed / ticks:.3%}; "
+          f"tracking error p95 {p95 * 1e3:.2f} mm (without fuzz {p95_base * 1e3:.2f}), max {err * 1e3:.2f} mm; daemon RSS {rss[0][1]} -> {rss[-1][1]} KiB "
+          f"(+{growth} KiB after 20 s)")
