@@ -31,15 +31,16 @@ LOG_FORMAT, LOG_VERSION = "phtrack-log", 1
 
 
 def record(out: Path, vehicle: str, connect: tuple[str, ...], duration: float | None = None, ready=None,
-           listen: tuple[str, ...] = ()) -> int:
+           listen: tuple[str, ...] = (), zenoh_config: Path | None = None) -> int:
     """Record until SIGTERM/SIGINT (or `duration` s); returns the number of samples written.
 
     With `listen`, nodes that connect to the recorder are linked from their start, so
-    nothing they publish first is missed (the demo uses this).
+    nothing they publish first is missed (the demo uses this). `zenoh_config`: a Zenoh JSON5
+    file used instead of listen/connect (e.g. the observer's TLS config, docs/security.md).
     """
     keys = bus.Keys(vehicle)
     q: queue.SimpleQueue = queue.SimpleQueue()
-    session = open_session(ZenohConfig(listen=listen, connect=connect, config_file=None))
+    session = open_session(ZenohConfig(listen=listen, connect=connect, config_file=zenoh_config))
     sub = session.declare_subscriber(f"{keys.prefix}/**", lambda s: q.put((time.time(), str(s.key_expr), s.payload.to_bytes())))  # noqa: F841
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -149,8 +150,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", help="also listen here for nodes to connect")
     p.add_argument("--duration", type=float, default=None, help="seconds (default: until Ctrl-C / SIGTERM)")
+    p.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                   help="a Zenoh JSON5 config to use instead of --connect/--listen (docs/security.md)")
     p.set_defaults(func=lambda a: 0 if record(a.out, a.vehicle, tuple(a.connect or ALL_ENDPOINTS), a.duration,
-                                              listen=tuple(a.listen)) >= 0 else 1)
+                                              listen=tuple(a.listen), zenoh_config=a.zenoh_config) >= 0 else 1)
     p = sub.add_parser("plot", help="the paper's seven figures and the summary table from a recording")
     p.add_argument("log", type=Path)
     p.add_argument("--out", type=Path, default=Path("out/plot"))

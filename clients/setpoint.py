@@ -21,6 +21,7 @@ import math
 import sys
 import time
 import uuid
+from pathlib import Path
 
 from service import bus
 from service.config import GAIN_KEYS, ZenohConfig
@@ -34,11 +35,11 @@ class NoController(RuntimeError):
 
 
 class Client:
-    def __init__(self, vehicle: str, connect: tuple[str, ...], timeout: float):
+    def __init__(self, vehicle: str, connect: tuple[str, ...], timeout: float, zenoh_config: Path | None = None):
         self.keys = bus.Keys(vehicle)
         self.timeout = timeout
-        self.connect = connect
-        self.session = open_session(ZenohConfig(listen=(), connect=connect, config_file=None))
+        self.connect = connect if zenoh_config is None else (f"the endpoints of {zenoh_config}",)
+        self.session = open_session(ZenohConfig(listen=(), connect=connect, config_file=zenoh_config))
         self.src = f"cli-{uuid.uuid4().hex[:8]}"
         self.seq = 0
 
@@ -270,6 +271,9 @@ def add_parser(sub) -> None:
     common.add_argument("--vehicle", default="paper_rov", help="vehicle name on the bus (default paper_rov)")
     common.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                         help=f"Zenoh endpoint(s) to reach the controller (default: {', '.join(ALL_ENDPOINTS)})")
+    common.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                        help="a Zenoh JSON5 config to use instead, e.g. TLS + access control (docs/security.md); "
+                             "its endpoints replace --connect")
     common.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the controller (default 3)")
     common.add_argument("--json", action="store_true", help="machine-readable output")
     verbs = p.add_subparsers(dest="verb", required=True)
@@ -316,7 +320,10 @@ def run(args) -> int:
         print("error: --timeout must be > 0", file=sys.stderr)
         return EXIT_USAGE
     try:
-        c = Client(args.vehicle, tuple(args.connect or ALL_ENDPOINTS), args.timeout)
+        zc = args.zenoh_config.resolve() if args.zenoh_config is not None else None
+        if zc is not None and not zc.is_file():
+            raise ValueError(f"--zenoh-config: no such file: {zc}")
+        c = Client(args.vehicle, tuple(args.connect or ALL_ENDPOINTS), args.timeout, zc)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
