@@ -16,6 +16,16 @@ PAPER_VEHICLE = CONFIG_DIR / "vehicles" / "paper_rov.toml"
 PAPER_CONTROLLER = CONFIG_DIR / "controller.paper.toml"
 
 
+def _minutes(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (0.0 < value <= 10_000.0):
+        raise argparse.ArgumentTypeError(f"minutes must be in (0, 10000], got {text}")
+    return value
+
+
 def _positive_rate(text: str) -> float:
     try:
         value = float(text)
@@ -137,6 +147,10 @@ def cmd_bench(args) -> int:
         from bench import core
 
         return core.main(json_out=args.json)
+    if args.what == "soak":
+        from bench import soak
+
+        return soak.main(args.minutes, json_out=args.json)
     from bench import daemon
 
     return daemon.main(json_out=args.json, seconds=args.seconds)
@@ -198,9 +212,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_fuzz(sub)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["core", "daemon"])
+    p.add_argument("what", choices=["core", "daemon", "soak"])
     p.add_argument("--json", action="store_true")
     p.add_argument("--seconds", type=float, default=30.0, help="daemon: seconds per rate (default 30)")
+    p.add_argument("--minutes", type=_minutes, default=30.0, help="soak: minutes to run (default 30)")
     p.set_defaults(func=cmd_bench)
     return parser
 
