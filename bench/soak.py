@@ -123,7 +123,7 @@ def summarise(samples: list[dict], minutes: float, modes: dict, rearms: int) -> 
 
 
 def main(minutes: float, json_out: bool = False) -> int:
-    res = run(minutes, out=(lambda s: None) if json_out else print)
+    res = run(minutes, out=(lambda s: None) if json_out else (lambda s: print(s, flush=True)))
     if json_out:
         print(json.dumps(res))
         return 0 if res["no_growth"] else 1

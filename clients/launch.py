@@ -80,8 +80,9 @@ def sim_config(out_dir: Path, name: str, sim_port: int, ctl_port: int, base: Pat
 class Process:
     """A phtrack subcommand as a child process, its output collected in the background."""
 
-    def __init__(self, args: list[str], env: dict | None = None):
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
+    def __init__(self, args: list[str], env: dict | None = None, prefix: tuple[str, ...] = ()):
+        # prefix: e.g. ("ip", "netns", "exec", NS), which execs the command (same pid)
+        self.proc = subprocess.Popen([*prefix, sys.executable, "-m", "service.cli", *args], cwd=ROOT, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, env={**os.environ, **(env or {})})
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)

@@ -144,9 +144,9 @@ NAV_TIMEOUT = 0.1  # s: the SITL tests' nav timeout (a busy test machine can sta
 class Observer:
     """The test's own session: reads daemon status and plant status."""
 
-    def __init__(self, name: str, ports: tuple[int, int]):
+    def __init__(self, name: str, endpoints: tuple[str, ...]):
         self.keys = bus.Keys(name)
-        self.session = open_session(ZenohConfig(listen=(), connect=tuple(f"tcp/127.0.0.1:{p}" for p in ports), config_file=None))
+        self.session = open_session(ZenohConfig(listen=(), connect=endpoints, config_file=None))
         self.status: list[tuple[float, dict]] = []
         self.sim: list[tuple[float, dict]] = []
         self._subs = [
@@ -155,7 +155,8 @@ class Observer:
         ]
 
     def mode_after(self, mode: str, t0: float, timeout: float) -> tuple[float, dict]:
-        return wait_for(lambda: next(((t, s) for t, s in self.status if t >= t0 and s["mode"] == mode), None), timeout, f"mode {mode}")
+        return wait_for(lambda: next(((t, s) for t, s in list(self.status) if t >= t0 and s["mode"] == mode), None),
+                        timeout, f"mode {mode}")
 
     def close(self):
         self.session.close()
@@ -172,7 +173,7 @@ class System:
             "disturbance.current_on_s": "0.0", "sim.command_timeout_s": "0.1", **sim_overrides})
         self.daemon = controller(self.daemon_cfg)
         self.plant = sim(self.sim_cfg)
-        self.obs = Observer(name, (self.ctl, self.plant_port))
+        self.obs = Observer(name, (f"tcp/127.0.0.1:{self.ctl}", f"tcp/127.0.0.1:{self.plant_port}"))
         wait_for(lambda: self.obs.status and self.obs.status[-1][1].get("nav_last_ms") is not None, 30,
                  "the daemon to hear the plant")
 

@@ -103,6 +103,7 @@ def test_bridge_killed_overrides_expire(chain):
     t_zero, _ = wait_for(lambda: next(((t, s) for t, s in chain.sim if t > t_kill and max(abs(x) for x in s["tau"]) < 1e-3), None),
                          10, "the plant's motors to go neutral")
     assert 3.0 - 0.3 <= t_zero - t_kill < 3.0 + 0.2 + 0.5  # RC_OVERRIDE_TIME, not sooner (no release was sent)
+    print(f"\nbridge SIGKILL: the vehicle's motors neutral after {t_zero - t_kill:.2f} s")
     # and with no nav the daemon fails safe
     wait_for(lambda: chain.status[-1][1]["mode"] == "FAILSAFE", 5, "FAILSAFE at the daemon")
 
@@ -117,6 +118,7 @@ def test_daemon_killed_bridge_goes_neutral(chain):
     t_zero, _ = wait_for(lambda: next(((t, s) for t, s in chain.sim if t > t_kill and max(abs(x) for x in s["tau"]) < 1e-3), None),
                          10, "neutral at the plant")
     assert t_zero - t_kill < 0.3 + 0.2 + 0.5
+    print(f"\ndaemon SIGKILL behind the bridge: the vehicle's motors neutral after {t_zero - t_kill:.2f} s")
     wait_for(lambda: chain.bridge_status[-1][0] > t_kill + 0.5 and not chain.bridge_status[-1][1]["commands_fresh"], 10,
              "the bridge to report its commands stale")
     assert chain.bridge.proc.poll() is None  # it stays up, waiting for a controller

@@ -34,16 +34,13 @@ import re
 import shutil
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from clients.launch import DAEMON_CONFIG, ROOT, SIM_CONFIG, configure, wait_for
-from service import bus
-from service.config import ZenohConfig
-from service.transport import open_session
+from clients.launch import DAEMON_CONFIG, ROOT, SIM_CONFIG, Process, configure, wait_for
+from sitl import Observer
 
 NAV_TIMEOUT = 0.1
 COMMAND_TIMEOUT = 0.1
@@ -133,32 +130,9 @@ class Net:
         self._made.clear()
 
 
-class NsProcess:
-    """A phtrack subcommand run inside a network namespace, its output collected in the background."""
-
-    def __init__(self, ns: str, args: list[str]):
-        # `ip netns exec` execs the command, so this pid is the python process itself
-        self.proc = subprocess.Popen(["ip", "netns", "exec", ns, sys.executable, "-m", "service.cli", *args], cwd=ROOT,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self.lines: list[str] = []
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self):
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip())
-
-    def output(self) -> str:
-        return "\n".join(self.lines)
-
-    def stop(self, timeout: float = 5.0) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+def ns_process(ns: str, args: list[str]) -> Process:
+    """A phtrack subcommand run inside a network namespace (`ip netns exec` execs it: the pid is python's)."""
+    return Process(args, prefix=("ip", "netns", "exec", ns))
 
 
 def node_config(base: Path, out_dir: Path, name: str, listen: tuple[str, ...], connect: tuple[str, ...],
@@ -171,27 +145,6 @@ def node_config(base: Path, out_dir: Path, name: str, listen: tuple[str, ...], c
         text = re.sub(rf"^{key} = \[.*\]", f"{key} = [{endpoints}]", text, flags=re.M)
     p.write_text(text)
     return p
-
-
-class Observer:
-    """The test's session in the root namespace: reaches the daemon and the plant by their root-facing links."""
-
-    def __init__(self, name: str, endpoints: tuple[str, ...]):
-        self.keys = bus.Keys(name)
-        self.session = open_session(ZenohConfig(listen=(), connect=endpoints, config_file=None))
-        self.status: list[tuple[float, dict]] = []
-        self.sim: list[tuple[float, dict]] = []
-        self._subs = [
-            self.session.declare_subscriber(self.keys.status, lambda s: self.status.append((time.monotonic(), bus.decode_map(s.payload.to_bytes())))),
-            self.session.declare_subscriber(self.keys.sim_status, lambda s: self.sim.append((time.monotonic(), bus.decode_map(s.payload.to_bytes())))),
-        ]
-
-    def mode_after(self, mode: str, t0: float, timeout: float) -> tuple[float, dict]:
-        return wait_for(lambda: next(((t, s) for t, s in list(self.status) if t >= t0 and s["mode"] == mode), None),
-                        timeout, f"mode {mode}")
-
-    def close(self):
-        self.session.close()
 
 
 def thrust(s: dict) -> float:
@@ -209,8 +162,8 @@ class System:
                 "reference_model.omega": "1.5", "watchdog.nav_timeout_s": str(NAV_TIMEOUT)})
             self.sim_cfg = node_config(SIM_CONFIG, tmp_path, name, (n.plant_ip, n.plant_obs_ip), (n.daemon_ip,), **{
                 "disturbance.current_on_s": "0.0", "sim.command_timeout_s": str(COMMAND_TIMEOUT)})
-            self.daemon = NsProcess(n.a, ["controller", "--config", str(self.daemon_cfg)])
-            self.plant = NsProcess(n.b, ["sim", "--config", str(self.sim_cfg)])
+            self.daemon = ns_process(n.a, ["controller", "--config", str(self.daemon_cfg)])
+            self.plant = ns_process(n.b, ["sim", "--config", str(self.sim_cfg)])
             self.obs = Observer(name, (f"tcp/{n.daemon_obs_ip}:{PORT}", f"tcp/{n.plant_obs_ip}:{PORT}"))
             wait_for(lambda: self.obs.status and self.obs.status[-1][1].get("nav_last_ms") is not None, 30,
                      "the daemon to hear the plant")

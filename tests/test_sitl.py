@@ -65,9 +65,11 @@ def test_plant_killed_failsafe_then_restart_recovers(system):
     assert s["reason"] == "navigation stale" and t_fs - t_kill < NAV_TIMEOUT + 0.3
     system.plant.proc.wait()
     system.plant = sim(system.sim_cfg)  # a new plant, at the start pose again
-    t_hold, s = system.obs.mode_after("HOLD", time.monotonic(), 30.0)
+    t_start = time.monotonic()
+    t_hold, s = system.obs.mode_after("HOLD", t_start, 30.0)
     assert s["reason"].startswith("navigation fresh again")
     assert system.daemon.proc.poll() is None
+    print(f"\nplant SIGKILL: FAILSAFE after {t_fs - t_kill:.3f} s; new plant started: HOLD after {t_hold - t_start:.2f} s")
 
 
 def test_daemon_killed_plant_thrust_decays_to_zero(system):
@@ -83,6 +85,7 @@ def test_daemon_killed_plant_thrust_decays_to_zero(system):
                                      None), 5.0, "the plant's thrust to decay")
     assert not s["command_fresh"]
     assert t_low - t_kill < 0.1 + 4.6 * 0.02 + 0.2 + 0.1
+    print(f"\ndaemon SIGKILL: plant thrust {before:.1f} N -> < 1 % after {t_low - t_kill:.3f} s")
     # and on to zero
     wait_for(lambda: max(abs(x) for x in system.obs.sim[-1][1]["tau"]) < 1e-6, 5.0, "zero thrust")
 
