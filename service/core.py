@@ -146,7 +146,8 @@ def tick(state: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, Out
     transitions: list[modes.Transition] = []
     replies = []
     nav_fresh = inp.nav is not None and inp.nav_fresh.fresh(now, w.nav_timeout_s)
-    nav_slow = inp.nav_rate_hz is not None and inp.nav_rate_hz < cfg.min_nav_rate_hz
+    # one sample of slack: a stream at exactly the minimum can be counted one short at the window's edges
+    nav_slow = inp.nav_rate_hz is not None and inp.nav_rate_hz + 1.0 / w.nav_rate_window_s < cfg.min_nav_rate_hz
     nav_ok = nav_fresh and not nav_slow
     s = replace(state, overruns=state.overruns.tick(inp.overrun))
     if nav_slow:

@@ -171,9 +171,12 @@ def test_slow_nav_fails_safe_and_recovers_only_after_recovery_s():
     outs = run(3.0, 0.001)
     t_hold = next(tt for tt, m, _, _ in outs if m == modes.HOLD)
     assert w.recovery_s <= t_hold - 1.0 <= w.nav_rate_window_s + w.recovery_s + 0.01
+    # at the certified minimum itself, nothing happens
+    outs = run(5.0, 1 / 352)
+    assert {m for _, m, _, _ in outs} == {modes.HOLD}
     # slow again, disarmed: arming is refused, with the numbers
-    run(3.5, 0.005)
-    run(3.501, 0.005, requests=((2, "disarm"),))
-    out = run(3.502, 0.005, requests=((3, "arm"),))
+    run(5.5, 0.005)
+    run(5.501, 0.005, requests=((2, "disarm"),))
+    out = run(5.502, 0.005, requests=((3, "arm"),))
     assert out[-1][1] == modes.STANDBY
     assert out[-1][3].replies[0][1] is False and "below the certified 352 Hz" in out[-1][3].replies[0][2]
