@@ -7,8 +7,8 @@ samples the daemon's status (period error p50/p99/max over the last 5 s, missed
 deadlines, compute) and the RSS of both processes from /proc. Printed: one row a minute,
 then the RSS growth and its slope after a warm-up (the first 2 minutes, or a fifth of
 the run if shorter) by least squares, the period-error trend (first vs last fifth) and
-the mode changes. Verdict "no growth": RSS after warm-up grows < 2 MiB and its slope
-stays < 50 KiB/min.
+the mode changes. Verdict "no growth": RSS after warm-up grows < 512 KiB and its slope
+stays < 5 KiB/min, in both processes.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from service.transport import open_session
 SAMPLE_S = 10.0
 GOAL_S = 20.0
 SQUARE = ((3.0, 0.0, 0.0), (3.0, 3.0, 90.0), (0.0, 3.0, 180.0), (0.0, 0.0, 270.0))
-GROWTH_LIMIT_KIB, SLOPE_LIMIT_KIB_MIN = 2048, 50.0
+GROWTH_LIMIT_KIB, SLOPE_LIMIT_KIB_MIN = 512, 5.0  # below ~7 MiB a day
 
 
 def rss_kib(pid: int) -> int:
