@@ -272,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
     from clients.identify import add_parser as add_identify
 
     add_identify(sub)
+    from clients.tune import add_parser as add_tune
+
+    add_tune(sub)
     from clients.fuzz import add_parser as add_fuzz
 
     add_fuzz(sub)

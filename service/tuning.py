@@ -1,0 +1,373 @@
+"""Choosing the PH gains from what a user knows (issue 15; `phtrack tune`, docs/tuning.md).
+
+Near rest (R = I, C(.) = 0, Dd linear) the closed loop of eqs (21)-(26) decouples per DOF.
+In the coordinates (p1 = z1, xt2, z3) of eq (22), with m = M_ii, a = Dd/m, b = D2 K2 and
+c = D3 K3, one DOF's characteristic polynomial is (docs/tuning.md derives it)
+
+    s^3 + (a + b + c) s^2 + (bc + K2 K3 + a (b + c) + K2/m + c D3/m) s
+        + a (bc + K2 K3) + (c/m)(K2 + D3 b)
+
+and the plant's own damping has cancelled: near rest the PH law *is* a PID on the position
+error with the model's damping fed forward (Kd = m a2, Kp = m a1, Ki = m a0). So the sampled,
+delayed loop near rest depends on three numbers per DOF, and the five PH gains only shape
+how the loop leaves the linear region. We place a triple pole at -omega (critically damped:
+the fastest decay for a given high-frequency gain, no oscillatory mode for the delay to
+destabilise) with the closed form D3 = 0 (the integral then acts through the position error
+only, z3' = R^T K2 xt2, eq 23):
+
+    Dd = 2 m omega,  D2 K2 = omega,  K2 = m omega^2 / 2,  K3 = 1 / m,  D3 = 0
+
+and choose omega per DOF as the largest one that (1) the sampled-loop certificate accepts
+at the nav rate with the nav delay times `delay_factor` over the plant-gain range, and (2)
+keeps the noise-driven part of every thruster's command within `noise_fraction` of its
+limit; a target bandwidth (or settling time) caps it and is refused, with the reason, when
+(1) or (2) cannot meet it. The reference model's limits are then the fastest 10 m goto (and
+90 deg turn) whose feed-forward thrust against the design current stays within `share` of
+each DOF's capacity. Pure functions; the shell is clients/tune.py.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from service.allocation import thrust_matrix
+from service.config import Vehicle
+from service.law import Gains
+from service.model import Damping, VesselModel
+from service.reference_model import RefModelParams, RefState
+from service.reference_model import step as ref_step
+from service.stability import certify, gain_grid, linearise, loop_parts, worst_radius
+
+OMEGA_MIN = 0.05  # rad/s: slower than this is no controller (a 2 % settling of ~2.5 min)
+SETTLE_X = 7.5415  # omega t at which e^-x (1 + x + x^2/2), a triple pole's envelope, is 2 %
+
+
+class TuneError(ValueError):
+    """Tuning cannot meet what was asked; the message says which DOF and which limit."""
+
+
+@dataclass(frozen=True)
+class NavNoise:
+    """Standard deviations of one nav sample (white between samples), SI units, radians."""
+
+    position_m: float = 0.0
+    heading_rad: float = 0.0
+    velocity_m_s: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+    depth_m: float = 0.0  # 4 DOF
+    heave_velocity_m_s: float = 0.0  # 4 DOF
+
+    def state_std(self, n: int) -> np.ndarray:
+        """Per component of x = [eta, nu] (2n)."""
+        if n == 3:
+            return np.array([self.position_m, self.position_m, self.heading_rad,
+                             self.velocity_m_s, self.velocity_m_s, self.yaw_rate_rad_s])
+        return np.array([self.position_m, self.position_m, self.depth_m, self.heading_rad,
+                         self.velocity_m_s, self.velocity_m_s, self.heave_velocity_m_s, self.yaw_rate_rad_s])
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    """What the user knows and wants. Every field is a `phtrack tune` option."""
+
+    nav_rate_hz: float  # the rate the law sees new nav at (the certificate's rate)
+    delay_s: float  # nav age at use plus the command path
+    gain_range: tuple[float, float] = (0.5, 2.0)  # delivered / commanded wrench
+    noise: NavNoise = NavNoise()
+    current_m_s: float = 0.2  # design water current, any horizontal direction
+    bandwidth: tuple[float | None, ...] | None = None  # rad/s per DOF; None: as fast as allowed
+    delay_factor: float = 1.5  # certified at delay_s times this (a delay margin of 50 %)
+    noise_fraction: float = 0.05  # noise-driven command std per thruster / its limit
+    share: float = 0.7  # of each DOF's capacity the reference's feed-forward may use
+    goto_m: float = 10.0  # the goto the reference limits are chosen for
+    turn_deg: float = 90.0
+    r_max: float = math.radians(30.0)  # rad/s: a cap on the reference's yaw rate (heading sensors, Coriolis)
+    r_acc_max: float = math.radians(30.0)  # rad/s^2
+
+
+@dataclass(frozen=True)
+class RefLimits:
+    omega: float
+    v_max: float
+    a_max: float
+    r_max: float  # rad/s
+    r_acc_max: float  # rad/s^2
+    heave_v_max: float | None = None
+    heave_a_max: float | None = None
+
+
+@dataclass(frozen=True)
+class Tuning:
+    gains: Gains
+    omega: tuple[float, ...]  # rad/s per DOF
+    limited_by: tuple[str, ...]  # per DOF: "certificate" | "noise" | "target"
+    reference: RefLimits
+    spectral_radius: float  # worst over the gain range at the nav rate and delay
+    worst_gain: float
+    margin_radius: float  # the same at delay_s * delay_factor
+    min_stable_rate_hz: int | None  # with the delay and gain range
+    delay_margin_s: float | None  # at the nav rate, worst gain
+    poles: tuple[tuple[complex, ...], ...]  # continuous closed-loop poles per DOF (nominal gain)
+    noise_n: tuple[float, ...]  # predicted command noise std per thruster, N
+    noise_pct: tuple[float, ...]  # the same, % of the thruster's smaller limit
+    tau_noise: tuple[float, ...]  # per DOF, N or N m
+    capacity: tuple[float, ...]  # per DOF, the largest wrench alone, N or N m
+    goto_s: float  # the reference's time to within 5 cm of a goto_m goto
+    turn_s: float  # ... and to within 1 deg of a turn_deg turn
+
+    def settling_s(self) -> tuple[float, ...]:
+        return tuple(SETTLE_X / w for w in self.omega)
+
+
+# ----------------------------------------------------------------------------- gains
+
+
+def axis_gains(m: float, omega: float) -> tuple[float, float, float, float, float]:
+    """(K2, K3, D2, D3, Dd) of one DOF: a triple closed-loop pole at -omega (module docstring)."""
+    return m * omega * omega / 2.0, 1.0 / m, 2.0 / (m * omega), 0.0, 2.0 * m * omega
+
+
+def gains_for(model: VesselModel, omega) -> Gains:
+    """Gains of every DOF from its bandwidth, m = M_ii (the coupling is the certificate's)."""
+    rows = np.array([axis_gains(float(model.M[i, i]), float(w)) for i, w in enumerate(omega)])
+    n = len(omega)
+    return Gains(K2=rows[:, 0].copy(), K3=rows[:, 1].copy(), D2=rows[:, 2].copy(), D3=rows[:, 3].copy(),
+                 Dd=Damping(linear=np.diag(rows[:, 4]), speed=np.zeros((n, n))))
+
+
+def char_poly(m: float, K2: float, K3: float, D2: float, D3: float, Dd: float) -> tuple[float, float, float]:
+    """(a2, a1, a0) of one DOF's closed loop near rest (module docstring)."""
+    a, b, c = Dd / m, D2 * K2, D3 * K3
+    return (a + b + c, b * c + K2 * K3 + a * (b + c) + K2 / m + c * D3 / m,
+            a * (b * c + K2 * K3) + (c / m) * (K2 + D3 * b))
+
+
+# ----------------------------------------------------------------------------- certificate
+
+
+def _axis_block(model: VesselModel, gains: Gains, axis: int, rate_hz: float, delay_s: float):
+    """One DOF's rows of the one-tick map P0 + g P1 (service.stability.loop_parts)."""
+    P0, P1 = loop_parts(linearise(model, gains), rate_hz, delay_s)
+    n = len(gains.K2)
+    idx = [axis, n + axis] + list(range(2 * n + axis, P0.shape[0], n))
+    return P0[np.ix_(idx, idx)], P1[np.ix_(idx, idx)]
+
+
+def _worst(P0, P1, gain_range) -> float:
+    return max(float(np.abs(np.linalg.eigvals(P0 + g * P1)).max()) for g in gain_grid(gain_range))
+
+
+def axis_ok(model: VesselModel, omega, axis: int, spec: TuneSpec) -> bool:
+    """Is this DOF certified (stable at delay_s * delay_factor over the gain range)?"""
+    g = gains_for(model, omega)
+    return _worst(*_axis_block(model, g, axis, spec.nav_rate_hz, spec.delay_s * spec.delay_factor), spec.gain_range) < 1.0
+
+
+def _largest(ok, lo: float, hi: float, points: int = 60, iters: int = 30) -> float | None:
+    """The top of the first interval of [lo, hi] where ok holds, scanning up a log grid (the
+    first failure after a success ends it), then bisecting that boundary. None: ok nowhere
+    on the grid. (With plant gain g > 1 the model's damping, fed forward, is over-cancelled:
+    (g - 1) D of negative damping, which too small a bandwidth cannot hold. So the
+    certified bandwidths are an interval, not all those below a bound.)"""
+    grid = [float(x) for x in np.geomspace(lo, hi, points)]
+    good = bad = None
+    for x in grid:
+        if ok(x):
+            good = x
+        elif good is not None:
+            bad = x
+            break
+    if good is None:
+        return None
+    if bad is None:
+        return good
+    for _ in range(iters):
+        mid = math.sqrt(good * bad)
+        good, bad = (mid, bad) if ok(mid) else (good, mid)
+        if bad / good < 1.0 + 1e-4:
+            break
+    return good
+
+
+# ----------------------------------------------------------------------------- noise and capacity
+
+
+def _pinv(vehicle: Vehicle) -> np.ndarray:
+    return np.linalg.pinv(thrust_matrix(vehicle.thrusters, vehicle.dof))
+
+
+def thruster_limits(vehicle: Vehicle) -> np.ndarray:
+    """Each thruster's smaller limit, N."""
+    return np.array([min(t.max_forward_n, t.max_reverse_n) for t in vehicle.thrusters])
+
+
+def capacity(vehicle: Vehicle) -> np.ndarray:
+    """Per DOF, the largest wrench it can have alone through the allocation's B^+ (N, N m)."""
+    pinv, lim = _pinv(vehicle), thruster_limits(vehicle)
+    return np.array([float(np.min(lim / np.maximum(np.abs(pinv[:, i]), 1e-12))) for i in range(vehicle.n)])
+
+
+def command_noise(vehicle: Vehicle, gains: Gains, noise: NavNoise) -> tuple[np.ndarray, np.ndarray]:
+    """(tau std per DOF, force std per thruster) driven by nav noise through the law's
+    Jacobian at rest, d tau_c / d [eta, nu] (eqs 19, 26; linearised), white per nav sample."""
+    lin = linearise(vehicle.model, gains)
+    sx = noise.state_std(vehicle.n)
+    cov_tau = lin.Kx @ np.diag(sx * sx) @ lin.Kx.T
+    pinv = _pinv(vehicle)
+    cov_f = pinv @ cov_tau @ pinv.T
+    return np.sqrt(np.maximum(np.diag(cov_tau), 0.0)), np.sqrt(np.maximum(np.diag(cov_f), 0.0))
+
+
+def noise_ok(vehicle: Vehicle, omega, spec: TuneSpec) -> bool:
+    _, f = command_noise(vehicle, gains_for(vehicle.model, omega), spec.noise)
+    return bool(np.all(f <= spec.noise_fraction * thruster_limits(vehicle) * (1.0 + 1e-9)))
+
+
+# ----------------------------------------------------------------------------- reference limits
+
+
+def _drag(model: VesselModel, axis: int, speed: float) -> float:
+    """|D(nu) nu| along one DOF at that speed through the water (eq 5)."""
+    nu = np.zeros(model.M.shape[0])
+    nu[axis] = speed
+    return float(abs((model.D.matrix(nu) @ nu)[axis]))
+
+
+def _fastest(model: VesselModel, axes, budget, distance: float, current: float) -> tuple[float, float]:
+    """(v, a) minimising distance/v + v/a (a trapezoidal move) with drag(v + current) +
+    m a <= budget on every axis named."""
+    best = (math.inf, 0.0, 0.0)
+    for v in np.geomspace(1e-3, 10.0, 400):
+        a = min((b - _drag(model, i, v + current)) / float(model.M[i, i]) for i, b in zip(axes, budget))
+        if a <= 0.0:
+            break
+        t = distance / v + v / a
+        if t < best[0]:
+            best = (t, float(v), float(a))
+    if best[1] == 0.0:
+        raise TuneError(f"the thrusters cannot hold the vehicle against a {current:g} m/s current "
+                        f"with {100 * (1 - 0.0):g} % of their capacity")
+    return best[1], best[2]
+
+
+def reference_limits(vehicle: Vehicle, omega, spec: TuneSpec) -> RefLimits:
+    """The reference model's limits: the fastest goto and turn whose feed-forward (m eta*''
+    plus the drag at v_max against the design current) stays within `share` of capacity;
+    the filter's omega at the slowest horizontal loop's (the loop then follows its reference)."""
+    cap = spec.share * capacity(vehicle)
+    model, n = vehicle.model, vehicle.n
+    y = n - 1
+    for i in (0, 1):
+        if _drag(model, i, spec.current_m_s) >= cap[i]:
+            raise TuneError(f"{vehicle.dof[i]}: holding against a {spec.current_m_s:g} m/s current takes "
+                            f"{_drag(model, i, spec.current_m_s):.0f} N, over {100 * spec.share:g} % of the "
+                            f"{cap[i] / spec.share:.0f} N the thrusters give")
+    v, a = _fastest(model, (0, 1), cap[0:2], spec.goto_m, spec.current_m_s)
+    r, ra = _fastest(model, (y,), cap[y:y + 1], math.radians(spec.turn_deg), 0.0)
+    r, ra = min(r, spec.r_max), min(ra, spec.r_acc_max)
+    heave = {}
+    if n == 4:
+        hb = cap[2] - abs(vehicle.net_buoyancy_n)
+        if hb <= 0.0:
+            raise TuneError(f"heave: the net buoyancy {vehicle.net_buoyancy_n:g} N takes all of "
+                            f"{100 * spec.share:g} % of the heave capacity {cap[2] / spec.share:.0f} N")
+        hv, ha = _fastest(model, (2,), (hb,), 2.0, 0.0)
+        heave = {"heave_v_max": hv, "heave_a_max": ha}
+    w_ref = min(omega[0], omega[1])
+    return RefLimits(omega=float(w_ref), v_max=v, a_max=a, r_max=r, r_acc_max=ra, **heave)
+
+
+def settle_time(ref: RefLimits, n: int, goal, tol_pos: float, tol_yaw: float, dt: float = 0.01, t_max: float = 600.0) -> float:
+    """Time for the reference model (service.reference_model.step) from rest to within tol of goal."""
+    p = RefModelParams(ref.omega, 1.0, ref.v_max, ref.a_max, ref.r_max, ref.r_acc_max, ref.heave_v_max, ref.heave_a_max)
+    s = RefState.at_rest((0.0,) * n)
+    t, last_out = 0.0, 0.0
+    while t < t_max:
+        s = ref_step(s, goal, p, dt)
+        t += dt
+        pos_err = math.hypot(s.pos[0] - goal[0], s.pos[1] - goal[1])
+        if pos_err > tol_pos or abs(s.pos[-1] - goal[-1]) > tol_yaw:
+            last_out = t
+        elif t - last_out > 5.0:
+            break
+    return last_out
+
+
+# ----------------------------------------------------------------------------- tune
+
+
+def tune(vehicle: Vehicle, spec: TuneSpec) -> Tuning:
+    """Gains, reference limits and their report for this vehicle and spec (module docstring).
+    Raises TuneError, naming the DOF and the limit, when a target cannot be met."""
+    n, model = vehicle.n, vehicle.model
+    if spec.bandwidth is not None and len(spec.bandwidth) != n:
+        raise TuneError(f"a bandwidth per DOF ({', '.join(vehicle.dof)}): {n} values, got {len(spec.bandwidth)}")
+    top = math.pi * spec.nav_rate_hz  # Nyquist: no sampled loop is faster
+    omega = [1.0] * n
+    limited = ["certificate"] * n
+    for i in range(n):  # each DOF alone: the others' gains do not enter its block
+        def ok(w, i=i):
+            trial = list(omega)
+            trial[i] = w
+            return axis_ok(model, trial, i, spec)
+        w = _largest(ok, OMEGA_MIN, top)
+        if w is None:
+            raise TuneError(f"{vehicle.dof[i]}: no bandwidth from {OMEGA_MIN:g} rad/s is certified at "
+                            f"{spec.nav_rate_hz:g} Hz with {spec.delay_s * spec.delay_factor * 1e3:g} ms delay "
+                            f"({spec.delay_factor:g} x {spec.delay_s * 1e3:g}) over plant gain "
+                            f"{spec.gain_range[0]:g}-{spec.gain_range[1]:g}")
+        target = None if spec.bandwidth is None else spec.bandwidth[i]
+        if target is not None:
+            if target > w:
+                raise TuneError(f"{vehicle.dof[i]}: a bandwidth of {target:g} rad/s is not certified at "
+                                f"{spec.nav_rate_hz:g} Hz with {spec.delay_s * spec.delay_factor * 1e3:g} ms delay over "
+                                f"plant gain {spec.gain_range[0]:g}-{spec.gain_range[1]:g}: at most {w:.3g} rad/s "
+                                f"(a faster nav rate or a shorter delay allows more)")
+            w, limited[i] = target, "target"
+        omega[i] = w
+    if not noise_ok(vehicle, omega, spec):  # one scale for all: the noise of every DOF reaches every thruster
+        s = _largest(lambda k: noise_ok(vehicle, [k * w for w in omega], spec), OMEGA_MIN / max(omega), 1.0, points=40)
+        if s is None or any(t == "target" for t in limited):
+            _, f = command_noise(vehicle, gains_for(model, omega), spec.noise)
+            worst = int(np.argmax(f / thruster_limits(vehicle)))
+            raise TuneError(f"nav noise: with {'the target bandwidth' if s is not None else 'any bandwidth'} the "
+                            f"command noise of thruster {vehicle.thrusters[worst].name} is "
+                            f"{100 * f[worst] / thruster_limits(vehicle)[worst]:.1f} % of its limit, over the "
+                            f"{100 * spec.noise_fraction:g} % allowed" +
+                            (f" (at most {s:.3g} x the target bandwidth meets it)" if s is not None else ""))
+        omega = [s * w for w in omega]
+        limited = ["noise"] * n
+    gains = gains_for(model, omega)
+    # the whole loop (the DOF couple through M's off-diagonal terms): back off until certified
+    for _ in range(40):
+        margin, _ = worst_radius(linearise(model, gains), spec.nav_rate_hz, spec.delay_s * spec.delay_factor, spec.gain_range)
+        if margin < 1.0:
+            break
+        omega = [0.95 * w for w in omega]
+        gains = gains_for(model, omega)
+    else:
+        raise TuneError("the coupled loop is not certified at any bandwidth the DOF allow alone")
+    cert = certify(model, gains, spec.nav_rate_hz, delay_s=spec.delay_s, gain_range=spec.gain_range, with_delay_margin=True)
+    poles = tuple(tuple(complex(x) for x in np.roots([1.0, *char_poly(float(model.M[i, i]), *(float(v[i]) for v in
+                  (gains.K2, gains.K3, gains.D2, gains.D3, np.diag(gains.Dd.linear))))])) for i in range(n))
+    tau_n, f_n = command_noise(vehicle, gains, spec.noise)
+    ref = reference_limits(vehicle, omega, spec)
+    goal = (spec.goto_m,) + (0.0,) * (n - 1)
+    turn = (0.0,) * (n - 1) + (math.radians(spec.turn_deg),)
+    return Tuning(
+        gains=gains, omega=tuple(float(w) for w in omega), limited_by=tuple(limited), reference=ref,
+        spectral_radius=cert.spectral_radius, worst_gain=cert.worst_gain, margin_radius=margin,
+        min_stable_rate_hz=cert.min_stable_rate_hz, delay_margin_s=cert.delay_margin_s, poles=poles,
+        noise_n=tuple(float(x) for x in f_n),
+        noise_pct=tuple(float(100.0 * x / lim) for x, lim in zip(f_n, thruster_limits(vehicle))),
+        tau_noise=tuple(float(x) for x in tau_n), capacity=tuple(float(x) for x in capacity(vehicle)),
+        goto_s=settle_time(ref, n, goal, 0.05, math.radians(1.0)),
+        turn_s=settle_time(ref, n, turn, 0.05, math.radians(1.0)),
+    )
+
+
+def with_bandwidth(spec: TuneSpec, bandwidth) -> TuneSpec:
+    return replace(spec, bandwidth=None if bandwidth is None else tuple(bandwidth))
