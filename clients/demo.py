@@ -17,12 +17,14 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import zenoh
 
 from clients.launch import ROOT, Process, daemon_config, free_port, sim_config, wait_for
 from clients.record import written_seqs
+from plant_sim.config import load_sim
 from service import bus
 from service.config import ZenohConfig
 from service.transport import open_session
@@ -31,22 +33,51 @@ PATH_FILE = ROOT / "configs" / "demo_path.csv"
 DEMO_SKIP = ("truth", "cmd/thrusters")  # keys the demo's recording leaves out (see run_demo)
 
 
+@dataclass(frozen=True)
+class Scenario:
+    """Which plant and controller files the demo runs, and at what rate."""
+
+    controller: Path
+    sim: Path
+    rate_hz: float | None  # None: the sim file's nav rate (one tick per nav sample in lockstep)
+    skip: tuple[str, ...]  # keys the recording leaves out
+    overrides: tuple[tuple[str, str], ...] = ()  # controller file keys for the demo's run
+
+
+# paper: the paper's ideal case (exact model, no noise, nav every tick), Appendix gains at 500 Hz; its
+# nav has no noise, so truth is left out (the same numbers). realistic: noise, latency, 50 Hz nav, 20 %
+# mismatch, varying current and waves (configs/sim*.realistic.toml), gains by `phtrack tune`; truth is
+# recorded, and the errors are the truth's (clients/record.run_from_log).
+SCENARIOS = {
+    "paper": Scenario(ROOT / "configs" / "controller.toml", ROOT / "configs" / "sim.toml", 500.0, DEMO_SKIP),
+    "realistic": Scenario(ROOT / "configs" / "controller.realistic.toml", ROOT / "configs" / "sim.realistic.toml", None,
+                          ("cmd/thrusters",)),
+    "bluerov2-realistic": Scenario(ROOT / "configs" / "controller.bluerov2.realistic.toml",
+                                   ROOT / "configs" / "sim.bluerov2.realistic.toml", None, ("cmd/thrusters",),
+                                   (("envelope.radius_m", "100.0"),)),  # the paper's path goes 62 m from home
+}
+
+
 def _cli(name: str, ports, *args: str) -> subprocess.CompletedProcess:
     connect = [x for p in ports for x in ("--connect", f"tcp/127.0.0.1:{p}")]
     return subprocess.run([sys.executable, "-m", "clients.cli", "setpoint", args[0], "--vehicle", name, *connect,
                            "--timeout", "10", *args[1:]], cwd=ROOT, capture_output=True, text=True, timeout=60)
 
 
-def run_demo(out: Path, rate_hz: float, t_end: float, quiet: bool = False) -> dict:
+def run_demo(out: Path, rate_hz: float | None, t_end: float, quiet: bool = False, scenario: str = "paper") -> dict:
     say = (lambda *a: None) if quiet else (lambda *a: print(*a, flush=True))
+    sc = SCENARIOS[scenario]
+    if rate_hz is None:
+        rate_hz = sc.rate_hz if sc.rate_hz is not None else load_sim(sc.sim).nav.rate_hz
     out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="phtrack-demo-"))
     name = f"demo{int(time.time() * 1000) % 10**6}"
     ctl, plant, rec = free_port(), free_port(), free_port()
     rate = f"{rate_hz:.1f}"
-    dcfg = daemon_config(work, name, ctl, plant, extra_connect=(rec,), **{"controller.clock": '"lockstep"', "controller.rate_hz": rate,
-                                                    "controller.nav_rate_hz": rate, "status.publish_reference": "true"})
-    scfg = sim_config(work, name, plant, ctl, extra_connect=(rec,), **{"nav.rate_hz": rate})
+    dcfg = daemon_config(work, name, ctl, plant, base=sc.controller, extra_connect=(rec,),
+                         **{"controller.clock": '"lockstep"', "controller.rate_hz": rate,
+                            "controller.nav_rate_hz": rate, "status.publish_reference": "true", **dict(sc.overrides)})
+    scfg = sim_config(work, name, plant, ctl, base=sc.sim, extra_connect=(rec,), **{"nav.rate_hz": rate})
     log = out / "demo.mcap"
     children: list[Process] = []
     session = None
@@ -58,7 +89,7 @@ def run_demo(out: Path, rate_hz: float, t_end: float, quiet: bool = False) -> di
         # over the thrusters): 40 % of the samples, and of the file
         recorder = Process(["record", str(log), "--vehicle", name, "--listen", f"tcp/127.0.0.1:{rec}",
                             "--connect", f"tcp/127.0.0.1:{ctl}", "--connect", f"tcp/127.0.0.1:{plant}",
-                            *(a for k in DEMO_SKIP for a in ("--exclude", k))], prefix=("nice", "-n", "10"))
+                            *(a for k in sc.skip for a in ("--exclude", k))], prefix=("nice", "-n", "10"))
         children.append(recorder)
         wait_for(lambda: any("recording" in ln for ln in recorder.lines) or recorder.proc.poll() is not None, 30, "the recorder")
         daemon = Process(["controller", "--config", str(dcfg)])
@@ -81,7 +112,8 @@ def run_demo(out: Path, rate_hz: float, t_end: float, quiet: bool = False) -> di
                     raise RuntimeError(f"`phtrack {' '.join(c.proc.args[3:5])}` exited ({c.proc.returncode}):\n{c.output()[-2000:]}")
             return True
 
-        say(f"demo: starting the plant, the controller ({rate_hz:g} Hz, lockstep) and a recorder on loopback Zenoh")
+        say(f"demo ({scenario}: {sc.controller.name}, {sc.sim.name}): starting the plant, the controller "
+            f"({rate_hz:g} Hz, lockstep) and a recorder on loopback Zenoh")
         wait_for(lambda: alive() and status and status[-1].get("nav_last_ms") is not None, 30, "the first nav at the controller")
         for args in (("arm",), ("path", str(PATH_FILE))):
             r = _cli(name, (ctl, plant), *args)
@@ -124,14 +156,16 @@ def run_demo(out: Path, rate_hz: float, t_end: float, quiet: bool = False) -> di
             "speed_up": t_end / run_wall,
             "control_rate_hz": rate_hz,
             "clock": "lockstep",
-            "saturated_time_s": _saturated_time(log, name, rate_hz),
+            "scenario": scenario,
+            **_saturation(log, name, rate_hz),
             "loop": {"compute_us": final_status.get("compute_us"), "compute_cpu_us": final_status.get("compute_cpu_us"),
                      "ticks": final_status.get("ticks")},
             "final_mode": final_status.get("mode"),
         })
         (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         c = summary["loop"]["compute_us"] or {}
-        say(f"saturated for {summary['saturated_time_s']:.2f} s; daemon compute per tick p50 {c.get('p50', 0):.0f} us, "
+        sat = ", ".join(f"{d} {p:.2f} %" for d, p in zip(summary["dof"], summary["saturated_pct"]))
+        say(f"saturated for {summary['saturated_time_s']:.2f} s ({sat} of ticks); daemon compute per tick p50 {c.get('p50', 0):.0f} us, "
             f"p99 {c.get('p99', 0):.0f} us; {summary['wall_s']:.1f} s wall in all")
         say(f"wrote 7 figures, summary.json and demo.mcap to {out}")
         return summary
@@ -156,32 +190,42 @@ def _wait_written(recorder: Process, heard: dict[str, int], timeout: float = 10.
     wait_for(caught_up, timeout, "the recorder to write the run's last samples", interval=0.05)
 
 
-def _saturated_time(log: Path, name: str, rate_hz: float) -> float:
+def _saturation(log: Path, name: str, rate_hz: float) -> dict:
+    """Time with any DOF saturated, and per DOF the share of ticks it was (cmd/wrench's flags)."""
     from clients.record import read_log
 
     _, samples = read_log(log, frozenset({"cmd/wrench"}))
     key = bus.Keys(name).cmd_wrench
-    n = 0
+    n, ticks, per = 0, 0, None
     for _, k, p in samples:
         if k == key:
             try:
-                n += any(bus.decode_wrench(p).saturated)
+                sat = bus.decode_wrench(p).saturated
             except bus.BusError:
-                pass
-    return n / rate_hz
+                continue
+            per = [0] * len(sat) if per is None else per
+            ticks += 1
+            n += any(sat)
+            for i, x in enumerate(sat):
+                per[i] += bool(x)
+    return {"saturated_time_s": n / rate_hz, "saturated_pct": [100.0 * x / max(ticks, 1) for x in (per or [])]}
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser("demo", help="the paper's manoeuvre on the real processes over Zenoh, in lockstep")
     p.add_argument("--out", type=Path, default=Path("out/demo"))
-    p.add_argument("--rate", type=float, default=500.0, help="control rate, Hz (default 500; the gains need >= 352)")
+    p.add_argument("--scenario", choices=tuple(SCENARIOS), default="paper",
+                   help="paper (default: the paper's ideal case, Appendix gains), realistic (noise, latency, 50 Hz nav, "
+                        "mismatch, current and waves; tuned gains), bluerov2-realistic")
+    p.add_argument("--rate", type=float, default=None,
+                   help="control rate, Hz (default: 500 for paper, whose gains need >= 352; else the nav rate)")
     p.add_argument("--t-end", type=float, default=120.0, help="simulated seconds (default 120)")
     p.set_defaults(func=_main)
 
 
 def _main(args) -> int:
     try:
-        summary = run_demo(args.out, args.rate, args.t_end)
+        summary = run_demo(args.out, args.rate, args.t_end, scenario=args.scenario)
     except KeyboardInterrupt:
         print("demo: interrupted; children stopped", file=sys.stderr)
         return 130

@@ -142,7 +142,7 @@ def read_log(path: Path, keys: frozenset | None = None):
     return header, msgs
 
 
-PLOT_KEYS = frozenset({"nav", "cmd/wrench", "reference", "status"})
+PLOT_KEYS = frozenset({"nav", "truth", "cmd/wrench", "reference", "status"})
 
 
 def run_from_log(path: Path) -> tuple[Run, dict]:
@@ -152,15 +152,22 @@ def run_from_log(path: Path) -> tuple[Run, dict]:
     `[status] publish_reference = true`), joined with the nav sample that tick used
     (by seq) and the wrench it commanded (by nav_seq). Returns (run, last daemon status).
     A 4-DOF vehicle's log (nav of 4-vectors) gives a 4-DOF run (and so the depth figure).
+    Where the log holds the plant's truth, the state is the truth published with that nav
+    sample (the plant gives it the nav's seq + 1): with nav noise and latency (lockstep:
+    truth is the state at the exchange, nav the measurement latency_s before) the errors
+    are the vehicle's, not the sensor's.
     """
     header, samples = read_log(path, PLOT_KEYS)
     keys = bus.Keys(header["vehicle"])
-    navs, wrench, refs, status = {}, {}, [], {}
+    navs, truths, wrench, refs, status = {}, {}, {}, [], {}
     for _, key, payload in samples:
         try:
             if key == keys.nav:
                 n = bus.decode_nav(payload)
                 navs[n.env.seq] = n
+            elif key == keys.truth:
+                tr = bus.decode_nav(payload)
+                truths[(tr.env.src, tr.env.seq)] = tr
             elif key == keys.cmd_wrench:
                 w = bus.decode_wrench(payload)
                 wrench.setdefault(w.nav_seq, w)
@@ -176,6 +183,7 @@ def run_from_log(path: Path) -> tuple[Run, dict]:
         n, w = navs.get(r["nav_seq"]), wrench.get(r["nav_seq"])
         if n is None or w is None:
             continue
+        n = truths.get((n.env.src, n.env.seq + 1), n)
         k = len(n.eta)
         if dof is None:
             dof = k

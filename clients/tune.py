@@ -91,16 +91,19 @@ def _mat(a: np.ndarray) -> str:
 
 
 def controller_toml(base: Path, out: Path, vehicle_path: Path, name: str, t: Tuning, spec: TuneSpec,
-                    rate_hz: float | None) -> str:
-    """The base controller file with what tuning chose; every other key as the base has it."""
-    text = base.read_text()
+                    rate_hz: float | None, command: str = "phtrack tune") -> str:
+    """The base controller file with what tuning chose; every other key as the base has it
+    (its opening comment, which describes its own gains, is replaced)."""
+    text = re.sub(r"\A(#[^\n]*\n)+", "", base.read_text())
     doc = read_toml(base)
     g, r = t.gains, t.reference
     n = len(g.K2)
     rel = Path(os.path.relpath(vehicle_path.resolve(), out.resolve().parent)).as_posix()
     if rel.startswith("../../"):  # far from the file: say where it is
         rel = vehicle_path.resolve().as_posix()
-    stamp = (f"# Gains by `phtrack tune` (service/tuning.py, docs/tuning.md): certified at {spec.nav_rate_hz:g} Hz nav with "
+    stamp = (f"# The controller daemon for {name}: `phtrack controller --config {out.name}`. Every key is required.\n"
+             f"# Written by `{command}`\n# from {base.name}, whose other keys it keeps.\n"
+             f"# Gains by `phtrack tune` (service/tuning.py, docs/tuning.md): certified at {spec.nav_rate_hz:g} Hz nav with "
              f"{spec.delay_s * 1e3:g} ms delay\n# ({spec.delay_factor:g}x that with margin) over plant gain "
              f"{spec.gain_range[0]:g}-{spec.gain_range[1]:g}; worst spectral radius {t.spectral_radius:.4f}, delay margin "
              f"{(t.delay_margin_s or 0) * 1e3:.0f} ms; bandwidth {', '.join(f'{w:.3g}' for w in t.omega)} rad/s.\n")
@@ -269,7 +272,8 @@ def _main(args) -> int:
         return 1
     print(json.dumps(as_dict(vehicle, result, spec)) if args.json else report(vehicle, result, spec))
     if args.out is not None:
-        text = controller_toml(args.base, args.out, args.vehicle, args.name or vehicle.name, result, spec, args.rate)
+        command = "phtrack " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["tune"] else "phtrack tune"
+        text = controller_toml(args.base, args.out, args.vehicle, args.name or vehicle.name, result, spec, args.rate, command)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.out.with_suffix(".tmp")
         tmp.write_text(text)

@@ -12,7 +12,8 @@ it (matched by `nav_seq`), integrates one nav period with it, and publishes nav 
 k + 1. It starts paused after the first exchange (so arming and setpoints land at a
 defined time) and runs to a simulated time on `sim/control` {"cmd": "run", "t_end": s}.
 Everything is then a function of the inputs and the seed: runs are bit-identical, and
-faster than real time. Nav latency is not simulated in lockstep.
+faster than real time. Nav latency is simulated in lockstep too: the nav of step k is the
+measurement of the state `latency_s` earlier (whole steps), its truth the state now.
 
 DOF from the vehicle file: nav, truth and the applied wrench carry n-vectors (3, or 4 with
 depth D and heave rate w, heading last); the state x of the status (and of the ArduSub
@@ -86,6 +87,9 @@ class Plant:
         self.state = initial(cfg.start, len(cfg.vehicle.thrusters))
         self.dt = 1.0 / cfg.step_hz
         self.nav_every = max(1, round(cfg.step_hz / cfg.nav.rate_hz))
+        # lockstep: the states of the last latency_s (whole steps), oldest first, for the delayed nav
+        lag = round(cfg.nav.latency_s * cfg.step_hz) if lockstep else 0
+        self.past: collections.deque = collections.deque([self.state.x] * (lag + 1), maxlen=lag + 1)
         self.k = 0
         self.t_origin: float | None = None  # real time: monotonic time of step 0 (sim time t = k dt after it)
         self.stalled_s = 0.0  # real time not simulated: stalls longer than MAX_CATCH_UP_S
@@ -171,15 +175,15 @@ class Plant:
                 self.pub_nav.put(nav)
             self.pub_truth.put(true)
 
-    def _measure(self):
+    def _measure(self, x=None):
         n = self.cfg.nav
-        return measure(self.state.x, n.position_std_m, n.heading_std_rad, n.velocity_std, n.yaw_rate_std, self.rng,
+        return measure(self.state.x if x is None else x, n.position_std_m, n.heading_std_rad, n.velocity_std, n.yaw_rate_std, self.rng,
                        n.depth_std_m, n.heave_velocity_std)
 
     # ------------------------------------------------------------------ lockstep
 
     def _publish_nav_now(self) -> None:
-        eta, nu = self._measure()
+        eta, nu = self._measure(self.past[0])  # measured latency_s ago
         env = self._next_env()
         self.awaiting = env.seq
         self.pub_truth.put(bus.encode_nav(self._next_env(), *truth(self.state.x)))
@@ -190,6 +194,7 @@ class Plant:
         for _ in range(self.nav_every):
             self.state, self.tau = step(self.state, self.targets, self.dt, self.pp, self.tm, self.cfg.disturbance, self.rng)
             self.k += 1
+            self.past.append(self.state.x)
         self._publish_nav_now()
 
     def _cmd_lockstep(self, sample) -> None:
