@@ -104,7 +104,7 @@ def run_demo(out: Path, rate_hz: float | None, t_end: float, quiet: bool = False
         # of one, kept by Zenoh itself, so no Python runs per sample (a callback per sample cost this process ~20 %
         # of a core, which the lockstep pair needs)
         last = {k: session.declare_subscriber(f"{keys.prefix}/{k}", zenoh.handlers.RingChannel(1))
-                for k in ("nav", "cmd/wrench", "reference", "setpoint", "status", "sim/status")}
+                for k in ("nav", "cmd/wrench", "reference", "setpoint", "status", "sim/status", "truth") if k not in sc.skip}
 
         def alive():
             for c in children:

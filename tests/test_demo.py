@@ -1,8 +1,11 @@
 """The one-command demo and lockstep: the three real processes plus the CLI and recorder.
 
-Bounds: the tracking errors stay below 1.3e-4 m and rad, twice the measured worst (6.53e-05 m,
-surge; the model is exact and the loop is deterministic at 500 Hz), and the integral action
-removes them by the end (below 1e-6).
+Bounds, paper scenario: the tracking errors stay below 1.3e-4 m and rad, twice the measured
+worst (6.53e-05 m, surge; the model is exact and the loop is deterministic at 500 Hz), and the
+integral action removes them by the end (below 1e-6). Realistic scenario (issue 15: noise,
+latency, 50 Hz nav, 20 % mismatch, current, waves; tuned gains): no DOF saturated for more
+than 1 % of the ticks, and the errors over t >= 5 s within the paper's own figures (surge
+0.2 m, sway 0.08 m, yaw 12 deg); measured 4.7 cm, 3.3 cm, 0.85 deg, nothing saturated.
 """
 
 from __future__ import annotations
@@ -21,11 +24,38 @@ from conftest import ROOT
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory):
-    out = tmp_path_factory.mktemp("demo")
-    summary = run_demo(out, 500.0, 120.0, quiet=True)
-    return out, summary
+def demos(tmp_path_factory):
+    """The paper's demo here and, at the same time, `phtrack demo --scenario realistic` as a user
+    runs it (lockstep owes nothing to timing: the two share the machine, in little more wall time
+    than the longer one alone)."""
+    out, real = tmp_path_factory.mktemp("demo"), tmp_path_factory.mktemp("realistic")
+    p = subprocess.Popen([sys.executable, "-m", "clients.cli", "demo", "--scenario", "realistic", "--out", str(real)],
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        summary = run_demo(out, 500.0, 120.0, quiet=True)
+        text, _ = p.communicate(timeout=300)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    return (out, summary), (real, p.returncode, text)
 
+
+@pytest.fixture(scope="module")
+def demo(demos):
+    return demos[0]
+
+
+def test_the_realistic_scenario_with_tuned_gains_tracks_within_the_papers_figures(demos):
+    real, code, text = demos[1]
+    print("\n" + text[-1200:])
+    assert code == 0, text
+    s = json.loads((real / "summary.json").read_text())
+    assert s["scenario"] == "realistic" and s["control_rate_hz"] == 50.0 and s["final_mode"] == "ACTIVE"
+    assert all(p <= 1.0 for p in s["saturated_pct"]) and len(s["saturated_pct"]) == 3, s["saturated_pct"]
+    bounds = {"surge": 0.2, "sway": 0.08, "yaw": 12.0 * 3.141592653589793 / 180.0}
+    for dof, bound in bounds.items():
+        assert s["dof"][dof]["max_abs_error"] < bound, (dof, s["dof"][dof])
+    assert len(list(real.glob("fig*.png"))) == 7
 
 def test_demo_tracks_the_manoeuvre_under_a_current(demo):
     out, summary = demo
@@ -67,14 +97,16 @@ def _trajectory(log):
 def test_lockstep_runs_are_bit_identical(tmp_path):
     # the two runs at once, each as `phtrack demo`: lockstep owes nothing to timing, so two runs
     # sharing the machine must agree to the bit (and take less wall time than one after the other)
-    runs = [subprocess.Popen([sys.executable, "-m", "clients.cli", "demo", "--out", str(tmp_path / d), "--t-end", "12"],
-                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for d in ("a", "b")]
+    # the realistic scenario: nav noise, latency and wave forces come from the plant's seeded generator
+    runs = [subprocess.Popen([sys.executable, "-m", "clients.cli", "demo", "--scenario", "realistic", "--out", str(tmp_path / d),
+                              "--t-end", "20"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            for d in ("a", "b")]
     for r in runs:
         out, _ = r.communicate(timeout=120)
         assert r.returncode == 0, out
     a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("a", "b"))
     ta, tb = _trajectory(tmp_path / "a" / "demo.mcap"), _trajectory(tmp_path / "b" / "demo.mcap")
-    assert len(ta) == len(tb) == int(12.0 * 500) + 1
+    assert len(ta) == len(tb) == int(20.0 * 50) + 1
     assert ta == tb  # every nav sample, to the last bit
     ra, _ = run_from_log(tmp_path / "a" / "demo.mcap")
     rb, _ = run_from_log(tmp_path / "b" / "demo.mcap")
