@@ -14,6 +14,7 @@ import sys
 
 import pytest
 
+from bench.ardusub import ArduSubChain, measure_goto
 from clients.identify import fit_dof
 from clients.launch import ROOT, Process, configure, free_port, wait_for
 from service.config import load_vehicle
@@ -185,3 +186,28 @@ def test_samples_out_of_time_order_are_dropped_before_the_fit():
     data, dropped = in_time_order(rows)
     assert dropped == 2 and data[:, 0].tolist() == [0.0, 0.02, 0.04]
     assert in_time_order([])[0].shape == (0, 3)
+
+
+def test_identify_tune_fly_reaches_a_ten_metre_goal_within_5_cm(identified, tmp_path):
+    """Issue 15's chain on the ArduSub face, from a vehicle nobody told phtrack about: the model
+    `phtrack identify` fitted (the +-100 us run above), `phtrack tune` on it for ArduSub's 50 Hz nav
+    with 60 ms delay, then the daemon with the tuned file through the bridge. README, "From an
+    unknown vehicle to tracking", gives the same commands."""
+    code, text, vehicle = identified["100"]
+    assert code == 0 and vehicle.is_file(), text
+    tuned = tmp_path / "controller.identified.toml"
+    r = subprocess.run([sys.executable, "-m", "clients.cli", "tune", "--vehicle", str(vehicle), "--current", "0.1",
+                        "--base", str(ROOT / "configs/controller.bluerov2.toml"), "--out", str(tuned)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+    print("\n" + r.stdout)
+    assert r.returncode == 0 and tuned.is_file(), r.stderr
+    chain = ArduSubChain(tmp_path, f"itf{free_port()}", daemon_base=tuned)
+    try:
+        assert chain.cli("arm").returncode == 0
+        wait_for(lambda: chain.truth and chain.status[-1][1]["mode"] == "HOLD", 10, "HOLD after arming")
+        m = measure_goto(chain, 10.0, 0.0, 0.0, hold_s=3.0, timeout_s=60.0)
+    finally:
+        chain.close()
+    print(f"identify -> tune -> fly, 10 m goto on the face: {m}")
+    assert m["t_5cm_s"] is not None and m["overshoot_m"] < 0.05 and m["cross_track_max_m"] < 0.05, m
+    assert m["hold_rms_m"] is None or m["hold_rms_m"] < 0.05, m
