@@ -48,14 +48,29 @@ def noise_from_file(path: Path) -> NavNoise:
 # ----------------------------------------------------------------------------- the controller file
 
 
+_HEADER = re.compile(r"^\s*\[\[?\s*[A-Za-z_][\w.\-\" ]*\]\]?\s*(#.*)?$", re.M)  # a table header, not an array row
+
+
 def _value_span(text: str, start: int) -> int:
-    """End of the TOML value starting at `start` (an array may span lines), before any comment."""
+    """End of the TOML value starting at `start` (an array may span lines and hold comments and
+    strings), before any comment after it."""
     if text[start] == "[":
-        depth = 0
-        for i in range(start, len(text)):
-            depth += {"[": 1, "]": -1}.get(text[i], 0)
+        depth, i = 0, start
+        while i < len(text):
+            c = text[i]
+            if c == "#":  # a comment inside the array: to the end of its line
+                i = text.find("\n", i)
+                i = len(text) if i < 0 else i
+                continue
+            if c in "\"'":
+                j = text.find(c, i + 1)
+                i = len(text) if j < 0 else j + 1
+                continue
+            depth += {"[": 1, "]": -1}.get(c, 0)
             if depth == 0:
                 return i + 1
+            i += 1
+        return len(text)
     m = re.compile(r'"[^"\n]*"|[^\s#]+').match(text, start)
     return m.end() if m else start
 
@@ -63,12 +78,13 @@ def _value_span(text: str, start: int) -> int:
 def set_key(text: str, section: str, key: str, value: str, note: str | None = None) -> str:
     """`key = value` in `[section]` of a TOML text (the key must be there); the line's comment
     is kept, or replaced by `note` (the base's comment may describe the value replaced)."""
-    head = re.search(rf"^\[{re.escape(section)}\][^\n]*$", text, re.M)
+    head = next((h for h in _HEADER.finditer(text)
+                 if h.group(0).split("#")[0].strip().strip("[]").strip() == section), None)
     if head is None:
         raise ConfigError(f"the base file has no [{section}]")
-    nxt = re.compile(r"^\[", re.M).search(text, head.end())
+    nxt = _HEADER.search(text, head.end())
     end = nxt.start() if nxt else len(text)
-    m = re.compile(rf"^{re.escape(key)}\s*=\s*", re.M).search(text, head.end(), end)
+    m = re.compile(rf"^[ \t]*{re.escape(key)}[ \t]*=[ \t]*", re.M).search(text, head.end(), end)
     if m is None:
         raise ConfigError(f"the base file has no [{section}] {key}")
     stop = _value_span(text, m.end())
@@ -151,9 +167,9 @@ def report(vehicle, t: Tuning, spec: TuneSpec) -> str:
         lines.append(f"| {d} | {t.omega[i]:.3g} | {poles} | {t.settling_s()[i]:.2f} s | {t.limited_by[i]} | "
                      f"{t.gains.K2[i]:.4g} | {t.gains.K3[i]:.4g} | {t.gains.D2[i]:.4g} | {t.gains.D3[i]:.4g} | "
                      f"{t.gains.Dd.linear[i, i]:.4g} |")
-    dm = "over 1000 ms" if t.delay_margin_s is None else f"{t.delay_margin_s * 1e3:.0f} ms"
+    dm = f"over {t.delay_margin_cap_s * 1e3:.0f} ms" if t.delay_margin_s is None else f"{t.delay_margin_s * 1e3:.0f} ms"
     lines += [f"certificate: worst spectral radius {t.spectral_radius:.4f} at {spec.nav_rate_hz:g} Hz (gain {t.worst_gain:.3g}); "
-              f"{t.margin_radius:.4f} at {spec.delay_factor:g} x the delay; minimum stable rate "
+              f"{t.margin_radius:.5f} at {spec.delay_factor:g} x the delay; minimum stable rate "
               f"{t.min_stable_rate_hz if t.min_stable_rate_hz is not None else 'none'} Hz; delay margin {dm}",
               "command noise per thruster (std, from nav noise): " + ", ".join(
                   f"{th.name} {f:.3g} N ({p:.1f} %)" for th, f, p in zip(vehicle.thrusters, t.noise_n, t.noise_pct))

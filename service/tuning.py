@@ -17,11 +17,10 @@ only, z3' = R^T K2 xt2, eq 23):
 
     Dd = 2 m omega,  D2 K2 = omega,  K2 = m omega^2 / 2,  K3 = 1 / m,  D3 = 0
 
-and choose omega per DOF as the largest one that (1) the sampled-loop certificate accepts
-at the nav rate with the nav delay times `delay_factor` over the plant-gain range, and (2)
-keeps the noise-driven part of every thruster's command within `noise_fraction` of its
-limit; a target bandwidth (or settling time) caps it and is refused, with the reason, when
-(1) or (2) cannot meet it. The reference model's limits are then the fastest 10 m goto (and
+and choose omega per DOF within the interval the sampled-loop certificate accepts (at the
+nav rate, the nav delay times `delay_factor`, over the plant-gain range), as high as the
+noise-driven part of every thruster's command allows (within `noise_fraction` of its
+limit): one scale on every DOF's highest certified bandwidth, none below its lowest. A target bandwidth (or settling time) is taken as it is, or refused with the reason. The reference model's limits are then the fastest 10 m goto (and
 90 deg turn) whose feed-forward thrust against the design current stays within `share` of
 each DOF's capacity. Pure functions; the shell is clients/tune.py.
 """
@@ -109,7 +108,8 @@ class Tuning:
     worst_gain: float
     margin_radius: float  # the same at delay_s * delay_factor
     min_stable_rate_hz: int | None  # with the delay and gain range
-    delay_margin_s: float | None  # at the nav rate, worst gain
+    delay_margin_s: float | None  # at the nav rate, worst gain; None: over delay_margin_cap_s
+    delay_margin_cap_s: float
     poles: tuple[tuple[complex, ...], ...]  # continuous closed-loop poles per DOF (nominal gain)
     noise_n: tuple[float, ...]  # predicted command noise std per thruster, N
     noise_pct: tuple[float, ...]  # the same, % of the thruster's smaller limit
@@ -166,29 +166,77 @@ def axis_ok(model: VesselModel, omega, axis: int, spec: TuneSpec) -> bool:
     return _worst(*_axis_block(model, g, axis, spec.nav_rate_hz, spec.delay_s * spec.delay_factor), spec.gain_range) < 1.0
 
 
-def _largest(ok, lo: float, hi: float, points: int = 60, iters: int = 30) -> float | None:
-    """The top of the first interval of [lo, hi] where ok holds, scanning up a log grid (the
-    first failure after a success ends it), then bisecting that boundary. None: ok nowhere
-    on the grid. (With plant gain g > 1 the model's damping, fed forward, is over-cancelled:
-    (g - 1) D of negative damping, which too small a bandwidth cannot hold. So the
-    certified bandwidths are an interval, not all those below a bound.)"""
+def _interval(ok, lo: float, hi: float, points: int = 60, iters: int = 30) -> tuple[float, float] | None:
+    """The first interval of [lo, hi] where ok holds, scanning up a log grid (the first failure
+    after a success ends it), each end then bisected. None: ok nowhere on the grid. (With plant
+    gain g > 1 the model's damping, fed forward, is over-cancelled: (g - 1) D of negative
+    damping, which too small a bandwidth cannot hold. So the certified bandwidths of a DOF are
+    an interval with a lower end, not all those below a bound.)"""
     grid = [float(x) for x in np.geomspace(lo, hi, points)]
-    good = bad = None
-    for x in grid:
+    first = last = None
+    below = above = None
+    for j, x in enumerate(grid):
         if ok(x):
-            good = x
-        elif good is not None:
-            bad = x
+            if first is None:
+                first, below = x, (grid[j - 1] if j > 0 else None)
+            last = x
+        elif first is not None:
+            above = x
             break
-    if good is None:
+    if first is None:
         return None
-    if bad is None:
+
+    def bisect(good, bad):
+        for _ in range(iters):
+            mid = math.sqrt(good * bad)
+            good, bad = (mid, bad) if ok(mid) else (good, mid)
+            if max(good, bad) / min(good, bad) < 1.0 + 1e-4:
+                break
         return good
-    for _ in range(iters):
-        mid = math.sqrt(good * bad)
-        good, bad = (mid, bad) if ok(mid) else (good, mid)
-        if bad / good < 1.0 + 1e-4:
+
+    return (first if below is None else bisect(first, below)), (last if above is None else bisect(last, above))
+
+
+def _between(lo, hi, s: float) -> list[float]:
+    """Per DOF, max(lo, k hi) with k = k0^(1 - s), k0 = min(lo / hi): s = 1 the highest certified
+    bandwidths, lower s one scale on all of them, no DOF below its lowest; s = 0 every lowest."""
+    k0 = min(a / b for a, b in zip(lo, hi))
+    k = k0 ** (1.0 - s)
+    return [max(a, k * b) for a, b in zip(lo, hi)]
+
+
+def _delay_margin(lin, rate_hz: float, gain_range, cap: float, resolution_s: float = 5e-4) -> float | None:
+    """The largest stable delay up to `cap` (None: stable there), as service.stability.delay_margin
+    but scanned in 16 steps of the cap, not quarter ticks: at 200 Hz the delayed state has a row per
+    tick in flight, and a quarter-tick scan to 250 ms took a minute. (A loop unstable only inside a
+    step and stable again above it would be missed; the certificate at the stated delay is exact.)"""
+    stable = lambda d: worst_radius(lin, rate_hz, d, gain_range)[0] < 1.0  # noqa: E731
+    if not stable(0.0):
+        return 0.0
+    lo = 0.0
+    for k in range(1, 17):
+        hi = cap * k / 16.0
+        if not stable(hi):
             break
+        lo = hi
+    else:
+        return None
+    while hi - lo > resolution_s:
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if stable(mid) else (lo, mid)
+    return lo
+
+
+def _largest_s(ok, iters: int = 40) -> float | None:
+    """The largest s in [0, 1] with ok(s), for ok true below some s* (bisection); None: not even 0."""
+    if ok(1.0):
+        return 1.0
+    if not ok(0.0):
+        return None
+    good, bad = 0.0, 1.0
+    for _ in range(iters):
+        mid = 0.5 * (good + bad)
+        good, bad = (mid, bad) if ok(mid) else (good, mid)
     return good
 
 
@@ -248,8 +296,8 @@ def _fastest(model: VesselModel, axes, budget, distance: float, current: float) 
         if t < best[0]:
             best = (t, float(v), float(a))
     if best[1] == 0.0:
-        raise TuneError(f"the thrusters cannot hold the vehicle against a {current:g} m/s current "
-                        f"with {100 * (1 - 0.0):g} % of their capacity")
+        raise TuneError(f"the thrusters cannot move the vehicle against a {current:g} m/s current within the "
+                        "share of their capacity allowed")
     return best[1], best[2]
 
 
@@ -306,51 +354,62 @@ def tune(vehicle: Vehicle, spec: TuneSpec) -> Tuning:
     if spec.bandwidth is not None and len(spec.bandwidth) != n:
         raise TuneError(f"a bandwidth per DOF ({', '.join(vehicle.dof)}): {n} values, got {len(spec.bandwidth)}")
     top = math.pi * spec.nav_rate_hz  # Nyquist: no sampled loop is faster
-    omega = [1.0] * n
+    lo, hi = [1.0] * n, [1.0] * n
     limited = ["certificate"] * n
-    for i in range(n):  # each DOF alone: the others' gains do not enter its block
+    for i in range(n):  # each DOF alone on its block of the one-tick map
         def ok(w, i=i):
-            trial = list(omega)
+            trial = [1.0] * n
             trial[i] = w
             return axis_ok(model, trial, i, spec)
-        w = _largest(ok, OMEGA_MIN, top)
-        if w is None:
+        found = _interval(ok, OMEGA_MIN, top)
+        if found is None:
             raise TuneError(f"{vehicle.dof[i]}: no bandwidth from {OMEGA_MIN:g} rad/s is certified at "
                             f"{spec.nav_rate_hz:g} Hz with {spec.delay_s * spec.delay_factor * 1e3:g} ms delay "
                             f"({spec.delay_factor:g} x {spec.delay_s * 1e3:g}) over plant gain "
                             f"{spec.gain_range[0]:g}-{spec.gain_range[1]:g}")
+        lo[i], hi[i] = found
         target = None if spec.bandwidth is None else spec.bandwidth[i]
         if target is not None:
-            if target > w:
+            if not lo[i] <= target <= hi[i]:
                 raise TuneError(f"{vehicle.dof[i]}: a bandwidth of {target:g} rad/s is not certified at "
                                 f"{spec.nav_rate_hz:g} Hz with {spec.delay_s * spec.delay_factor * 1e3:g} ms delay over "
-                                f"plant gain {spec.gain_range[0]:g}-{spec.gain_range[1]:g}: at most {w:.3g} rad/s "
-                                f"(a faster nav rate or a shorter delay allows more)")
-            w, limited[i] = target, "target"
-        omega[i] = w
-    if not noise_ok(vehicle, omega, spec):  # one scale for all: the noise of every DOF reaches every thruster
-        s = _largest(lambda k: noise_ok(vehicle, [k * w for w in omega], spec), OMEGA_MIN / max(omega), 1.0, points=40)
-        if s is None or any(t == "target" for t in limited):
-            _, f = command_noise(vehicle, gains_for(model, omega), spec.noise)
-            worst = int(np.argmax(f / thruster_limits(vehicle)))
-            raise TuneError(f"nav noise: with {'the target bandwidth' if s is not None else 'any bandwidth'} the "
-                            f"command noise of thruster {vehicle.thrusters[worst].name} is "
-                            f"{100 * f[worst] / thruster_limits(vehicle)[worst]:.1f} % of its limit, over the "
-                            f"{100 * spec.noise_fraction:g} % allowed" +
-                            (f" (at most {s:.3g} x the target bandwidth meets it)" if s is not None else ""))
-        omega = [s * w for w in omega]
-        limited = ["noise"] * n
+                                f"plant gain {spec.gain_range[0]:g}-{spec.gain_range[1]:g}: only {lo[i]:.3g}-{hi[i]:.3g} "
+                                "rad/s is" + (" (a faster nav rate or a shorter delay allows more)" if target > hi[i] else
+                                               " (below it the fed-forward damping, over-cancelled at the top of the gain "
+                                               "range, is not held)"))
+            lo[i] = hi[i] = target
+            limited[i] = "target"
+    # the noise of every DOF reaches every thruster: one scale on the highest certified bandwidths,
+    # none below its lowest (_between), as high as the bound allows
+    s_noise = _largest_s(lambda s: noise_ok(vehicle, _between(lo, hi, s), spec))
+    if s_noise is None:
+        _, f = command_noise(vehicle, gains_for(model, lo), spec.noise)
+        worst = int(np.argmax(f / thruster_limits(vehicle)))
+        what = "the target bandwidth" if all(t == "target" for t in limited) else "the lowest certified bandwidths"
+        raise TuneError(f"nav noise: with {what} ({', '.join(f'{d} {w:.3g}' for d, w in zip(vehicle.dof, lo))} rad/s) "
+                        f"the command noise of thruster {vehicle.thrusters[worst].name} is "
+                        f"{100 * f[worst] / thruster_limits(vehicle)[worst]:.1f} % of its limit, over the "
+                        f"{100 * spec.noise_fraction:g} % allowed (less noisy nav, or a larger --noise-fraction)")
+    if s_noise < 1.0:
+        limited = [t if t == "target" else "noise" for t in limited]
+
+    # the whole loop (the DOF couple through M's off-diagonal terms): the highest s it is certified at
+    def coupled(s):
+        g = gains_for(model, _between(lo, hi, s))
+        return worst_radius(linearise(model, g), spec.nav_rate_hz, spec.delay_s * spec.delay_factor, spec.gain_range)[0] < 1.0
+
+    s = s_noise if coupled(s_noise) else _largest_s(lambda x: x <= s_noise and coupled(x))
+    if s is None:
+        raise TuneError("the coupled loop (through the model's off-diagonal mass) is not certified anywhere between "
+                        "the DOF's own certified bandwidths")
+    omega = _between(lo, hi, s)
     gains = gains_for(model, omega)
-    # the whole loop (the DOF couple through M's off-diagonal terms): back off until certified
-    for _ in range(40):
-        margin, _ = worst_radius(linearise(model, gains), spec.nav_rate_hz, spec.delay_s * spec.delay_factor, spec.gain_range)
-        if margin < 1.0:
-            break
-        omega = [0.95 * w for w in omega]
-        gains = gains_for(model, omega)
-    else:
-        raise TuneError("the coupled loop is not certified at any bandwidth the DOF allow alone")
-    cert = certify(model, gains, spec.nav_rate_hz, delay_s=spec.delay_s, gain_range=spec.gain_range, with_delay_margin=True)
+    margin = worst_radius(linearise(model, gains), spec.nav_rate_hz, spec.delay_s * spec.delay_factor, spec.gain_range)[0]
+    cert = certify(model, gains, spec.nav_rate_hz, delay_s=spec.delay_s, gain_range=spec.gain_range)
+    # the delay margin, searched up to 4x the delay (at least 0.25 s): past that it is "more than"
+    # (its scan grows the state with the delay: up to 1 s at a fast rate took minutes)
+    cap = max(4.0 * spec.delay_s, 0.25)
+    dm = _delay_margin(linearise(model, gains), spec.nav_rate_hz, spec.gain_range, cap)
     poles = tuple(tuple(complex(x) for x in np.roots([1.0, *char_poly(float(model.M[i, i]), *(float(v[i]) for v in
                   (gains.K2, gains.K3, gains.D2, gains.D3, np.diag(gains.Dd.linear))))])) for i in range(n))
     tau_n, f_n = command_noise(vehicle, gains, spec.noise)
@@ -360,7 +419,7 @@ def tune(vehicle: Vehicle, spec: TuneSpec) -> Tuning:
     return Tuning(
         gains=gains, omega=tuple(float(w) for w in omega), limited_by=tuple(limited), reference=ref,
         spectral_radius=cert.spectral_radius, worst_gain=cert.worst_gain, margin_radius=margin,
-        min_stable_rate_hz=cert.min_stable_rate_hz, delay_margin_s=cert.delay_margin_s, poles=poles,
+        min_stable_rate_hz=cert.min_stable_rate_hz, delay_margin_s=dm, delay_margin_cap_s=cap, poles=poles,
         noise_n=tuple(float(x) for x in f_n),
         noise_pct=tuple(float(100.0 * x / lim) for x, lim in zip(f_n, thruster_limits(vehicle))),
         tau_noise=tuple(float(x) for x in tau_n), capacity=tuple(float(x) for x in capacity(vehicle)),
