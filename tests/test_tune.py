@@ -112,7 +112,8 @@ def test_issue15_tuned_gains_are_certified_with_margin_and_quiet(issue15, name):
     assert cert.spectral_radius == pytest.approx(result.spectral_radius, abs=1e-9)
     # the delay margin: None means stable up to 1 s
     assert cert.delay_margin_s is None or cert.delay_margin_s >= 1.5 * DELAY_S, cert.delay_margin_s
-    assert result.delay_margin_s == cert.delay_margin_s
+    # tune's own scan (16 steps of its cap, bisected to 0.5 ms) agrees with the certificate's
+    assert result.delay_margin_s == pytest.approx(cert.delay_margin_s, abs=1e-3)
     # the noise bound, as reported and recomputed
     assert len(result.noise_pct) == len(vehicle.thrusters)
     assert max(result.noise_pct) <= NOISE_BOUND_PCT + TOL_PCT, result.noise_pct
