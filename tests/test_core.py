@@ -195,14 +195,19 @@ def _after_saturation(dcfg, cfg, antiwindup):
 
 
 def test_antiwindup_prevents_overshoot_after_long_saturation(dcfg, cfg):
-    sat, drift, north, still = _after_saturation(dcfg, cfg, "freeze")
+    # the two 92 s runs (92 000 ticks each) side by side, one per core: pure and deterministic, so
+    # where they run changes nothing
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(2) as pool:  # spawn: no fork of a process with Zenoh threads
+        runs = [pool.apply_async(_after_saturation, (dcfg, cfg, aw)) for aw in ("freeze", "none")]
+        (sat, drift, north, still), (sat_n, drift_n, north_n, still_n) = (r.get(timeout=600) for r in runs)
     assert sat > 9000 and drift > 5.0  # saturated nearly all the 10 s, pushed metres away
     # With anti-windup the vehicle comes back at the reference model's speed and stops
     # at the hold pose: no overshoot past it (south of 0), settled within 80 s.
     assert north.min() > -0.01 and abs(north[-1]) < 0.01 and not still
     # Without it the integral winds up during the saturation: 80 s after the current has
     # gone the thrusters are still saturated and the vehicle is nowhere near the hold pose.
-    sat_n, drift_n, north_n, still_n = _after_saturation(dcfg, cfg, "none")
     assert sat_n > 9000
     assert still_n and abs(north_n[-1]) > 1.0 and abs(north_n[-1]) > 1000 * abs(north[-1])
 
