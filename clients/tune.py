@@ -90,11 +90,24 @@ def set_key(text: str, section: str, key: str, value: str, note: str | None = No
     stop = _value_span(text, m.end())
     eol = text.find("\n", stop)
     eol = len(text) if eol < 0 else eol
-    return text[:m.end()] + value + note + text[eol:] if note is not None else text[:m.end()] + value + text[stop:]
+    if note is None:
+        return text[:m.end()] + value + text[stop:]
+    # the old comment may continue on indented comment-only lines: they go with it
+    cont = re.compile(r"\n[ \t]{8,}#[^\n]*")
+    while (c := cont.match(text, eol)) is not None:
+        eol = c.end()
+    return text[:m.end()] + value + note + text[eol:]
+
+
+def set_header_note(text: str, section: str, note: str) -> str:
+    """The comment on a `[section]` header line, replaced."""
+    # with the old comment's continuation lines (indented, comment only)
+    return re.sub(rf"^\[{re.escape(section)}\][^\n]*(\n[ \t]{{8,}}#[^\n]*)*", lambda _: f"[{section}]".ljust(30) + note,
+                  text, count=1, flags=re.M)
 
 
 def _num(x: float) -> str:
-    t = f"{x:.4g}"
+    t = f"{x:.5g}"
     return t if any(c in t for c in ".en") else t + ".0"
 
 
@@ -133,10 +146,13 @@ def controller_toml(base: Path, out: Path, vehicle_path: Path, name: str, t: Tun
             ("nav_delay_s", _num(spec.delay_s), "s, nav age at use plus the command path (certified)"),
             ("plant_gain", _vec(spec.gain_range), "delivered / commanded wrench: the range certified")):
         text = set_key(text, "controller", key, value, "    # " + note)
-    for key, value in (("K2", g.K2), ("K3", g.K3), ("D2", g.D2), ("D3", g.D3)):
-        text = set_key(text, "gains", key, _vec(value))
-    text = set_key(text, "gains.Dd", "linear", _mat(g.Dd.linear))
+    text = set_header_note(text, "gains", "# by phtrack tune: a triple pole at -bandwidth per DOF (docs/tuning.md)")
+    for key, value, note in (("K2", g.K2, "m w^2 / 2 (eq 22)"), ("K3", g.K3, "1 / m (eq 22)"),
+                             ("D2", g.D2, "w / K2 (eqs 21, 24)"), ("D3", g.D3, "0: z3 integrates the position error (eq 23)")):
+        text = set_key(text, "gains", key, _vec(value), "    # " + note)
+    text = set_key(text, "gains.Dd", "linear", _mat(g.Dd.linear), "    # 2 m w")
     text = set_key(text, "gains.Dd", "speed", _mat(np.zeros((n, n))))
+    text = set_header_note(text, "reference_model", "# limits by phtrack tune: the fastest goto within the thrust share")
     wd = doc.get("watchdog", {})
     text = set_key(text, "watchdog", "nav_timeout_s", _num(max(float(wd.get("nav_timeout_s", 0.0)), 10.0 / spec.nav_rate_hz)),
                    "    # nav older than this -> FAILSAFE (at least 10 nav periods)")

@@ -41,6 +41,7 @@ from service.reference_model import step as ref_step
 from service.stability import certify, gain_grid, linearise, loop_parts, worst_radius
 
 OMEGA_MIN = 0.05  # rad/s: slower than this is no controller (a 2 % settling of ~2.5 min)
+RHO_EDGE = 0.9995  # "stable" at the margin: a hair inside 1, so gains written to 4-5 digits stay certified
 SETTLE_X = 7.5415  # omega t at which e^-x (1 + x + x^2/2), a triple pole's envelope, is 2 %
 
 
@@ -163,7 +164,7 @@ def _worst(P0, P1, gain_range) -> float:
 def axis_ok(model: VesselModel, omega, axis: int, spec: TuneSpec) -> bool:
     """Is this DOF certified (stable at delay_s * delay_factor over the gain range)?"""
     g = gains_for(model, omega)
-    return _worst(*_axis_block(model, g, axis, spec.nav_rate_hz, spec.delay_s * spec.delay_factor), spec.gain_range) < 1.0
+    return _worst(*_axis_block(model, g, axis, spec.nav_rate_hz, spec.delay_s * spec.delay_factor), spec.gain_range) < RHO_EDGE
 
 
 def _interval(ok, lo: float, hi: float, points: int = 60, iters: int = 30) -> tuple[float, float] | None:
@@ -396,7 +397,7 @@ def tune(vehicle: Vehicle, spec: TuneSpec) -> Tuning:
     # the whole loop (the DOF couple through M's off-diagonal terms): the highest s it is certified at
     def coupled(s):
         g = gains_for(model, _between(lo, hi, s))
-        return worst_radius(linearise(model, g), spec.nav_rate_hz, spec.delay_s * spec.delay_factor, spec.gain_range)[0] < 1.0
+        return worst_radius(linearise(model, g), spec.nav_rate_hz, spec.delay_s * spec.delay_factor, spec.gain_range)[0] < RHO_EDGE
 
     s = s_noise if coupled(s_noise) else _largest_s(lambda x: x <= s_noise and coupled(x))
     if s is None:

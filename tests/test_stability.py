@@ -225,7 +225,8 @@ def test_shipped_bluerov2_gains_are_certified_with_delay_and_gain_range():
     assert c.nav_delay_s == 0.06 and c.plant_gain == (0.5, 2.0) and cfg.nav_rate_hz == 50.0
     lin = linearise(cfg.vehicle.model, c.gains)
     rho, g = worst_radius(lin, 50.0, c.nav_delay_s, c.plant_gain)
-    assert rho <= 0.97
+    assert rho <= 0.98  # phtrack tune's gains (0.9757); it certifies them at 1.5 x the delay
+    assert worst_radius(lin, 50.0, 1.5 * c.nav_delay_s, c.plant_gain)[0] < 1.0
     # the 9-point grid refined near its worst is the worst of a dense grid
     from service.stability import closed_loop_matrix
 
@@ -247,9 +248,9 @@ def test_cli_delay_and_gain_range():
     ok = _cli_bluerov2("--rate", "50", "--delay-ms", "60", "--gain-range", "0.5", "2", "--json")
     assert ok.returncode == 0, ok.stderr
     doc = json.loads(ok.stdout)
-    assert doc["delay_s"] == 0.06 and doc["gain_range"] == [0.5, 2.0] and doc["spectral_radius"] <= 0.97
+    assert doc["delay_s"] == 0.06 and doc["gain_range"] == [0.5, 2.0] and doc["spectral_radius"] <= 0.98
     assert doc["margin"] == pytest.approx(1.0 - doc["spectral_radius"]) and 0.5 <= doc["worst_gain"] <= 2.0
-    assert doc["delay_margin_s"] > 0.06
+    assert doc["delay_margin_s"] >= 0.09 - 1e-3  # tune's margin: 1.5 x the 60 ms
     text = _cli_bluerov2("--rate", "50", "--delay-ms", "60", "--gain-range", "0.5", "2")
     assert text.returncode == 0 and "stable" in text.stdout and "delay margin" in text.stdout
     too_late = _cli_bluerov2("--rate", "50", "--delay-ms", str(doc["delay_margin_s"] * 1e3 + 5), "--gain-range", "0.5", "2")
