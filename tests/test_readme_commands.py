@@ -75,7 +75,7 @@ SKIP: dict[str, str] = {}
 SKIP_INLINE: dict[str, str] = {
     "phtrack demo": "CI runs it (the quick start's `phtrack demo --out out/demo`)",
     "phtrack demo --scenario realistic": "tests/test_demo.py runs it as written (beside the paper's demo, 35 s)",
-    "phtrack bench ardusub": "about two minutes (README); the gotos it measures are run by the ArduSub block here",
+    "phtrack bench ardusub": "about three minutes (README); the gotos it measures are run by the ArduSub block here",
     "phtrack bench daemon": "30 s at each of three rates, and README gives no shorter form to check it with",
     "phtrack bench daemon --load 2 --seconds 20": "realtime on and off, 20 s each after start-up (over a minute); "
                                                   "tests/test_load.py runs the same load on the real daemon and plant",
