@@ -21,6 +21,7 @@ import math
 import os
 import random
 import time
+import tomllib
 
 from bench.soak import mem_kib
 from clients.fuzz import payload_for
@@ -35,6 +36,22 @@ from conftest import ROOT
 SECONDS = 30.0
 BASELINE_S = 10.0
 RATE = 2000.0
+
+
+def _tuned_gains() -> dict[str, str]:
+    """The gains of configs/controller.realistic.toml (by phtrack tune, delay margin 162 ms), as daemon overrides.
+
+    The Appendix gains need >= 352 Hz: on this shared 2-core VM a few-ms stall of the 1 kHz loop (host steal
+    of up to 15 % of a core was measured) saturated all three DOF and left the vehicle 0.1-0.5 m off its
+    reference for a second, with or without the fuzzer (2 of 9 baselines had a p95 of 120-198 mm). The test
+    measures what the fuzzer does to the loop, so it flies gains a stall does not upset."""
+    g = tomllib.loads((ROOT / "configs" / "controller.realistic.toml").read_text())["gains"]
+    out = {f"gains.{k}": repr(list(g[k])) for k in ("K2", "K3", "D2", "D3")}
+    out.update({f"gains.Dd.{k}": repr([list(r) for r in g["Dd"][k]]) for k in ("linear", "speed")})
+    return out
+
+
+TUNED_GAINS = _tuned_gains()
 
 
 def test_every_generated_payload_is_refused():
@@ -94,7 +111,7 @@ def _rejected(status: dict) -> dict[str, int]:
 def test_live_fuzz_while_tracking(tmp_path):
     # realtime on, from the config files' [realtime] (the tick and step threads SCHED_FIFO 20, as on a vehicle):
     # the daemon and the plant hold 1 kHz while the fuzzer and the test take the CPU
-    s = System(tmp_path, f"fz{int(time.monotonic() * 1000) % 10**6}", realtime=True)
+    s = System(tmp_path, f"fz{int(time.monotonic() * 1000) % 10**6}", realtime=True, daemon_overrides=TUNED_GAINS)
     bound = _wrench_bound(load_daemon(s.daemon_cfg).vehicle)
     commands = {"wrench": 0, "thrusters": 0}
     per_second: dict[int, int] = {}  # wrench commands per whole second of the daemon's own stamp (wall clock)
@@ -172,6 +189,7 @@ def test_live_fuzz_while_tracking(tmp_path):
     # the pose moving on (0.5 m/s) while a sample waits out a scheduling stall of this 2-core box.
     base = sorted(math.hypot(*st["error"][:2]) for t, st in s.obs.status if t_base <= t < t_start and st["error"])
     fuzzed = sorted(math.hypot(*st["error"][:2]) for st in during if st["error"])
+    print("DBG", [(round(t - t_base, 1), st["mode"], round(math.hypot(*st["error"][:2]), 3), [round(x, 2) for x in st["eta"]], st.get("saturated")) for t, st in s.obs.status if t_base - 6 <= t <= t_end and st["error"]])
     p95_base, p95, err = base[int(0.95 * len(base))], fuzzed[int(0.95 * len(fuzzed))], fuzzed[-1]
     # the fuzzer takes most of a core here, so samples wait longer: +3 mm is 6 ms more at 0.5 m/s
     assert p95 <= 2.0 * p95_base + 0.003 and err < 0.025, (p95_base, p95, err)
