@@ -278,6 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
     from clients.fuzz import add_parser as add_fuzz
 
     add_fuzz(sub)
+    from clients.router import add_router
+
+    add_router(sub)
+    from clients.fleet import add_parser as add_fleet
+
+    add_fleet(sub)
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["core", "daemon", "soak", "ardusub"])

@@ -1,0 +1,115 @@
+"""`phtrack router`: a Zenoh router in a zenoh-python session (issue 16; docs/fleet.md).
+
+zenohd is not on PyPI; the eclipse-zenoh wheel has the router's routing and its access
+control in its core, so a session opened with mode "router" routes as zenohd does (without
+plugins or the admin space). A vehicle host runs one beside its peer mesh (nav and commands
+stay on that mesh), the shore host one that connects to every vehicle's router.
+
+The router listens on `--listen` and keeps trying `--connect` (another router, or the
+vehicle's peers) until they answer; `--config FILE.json5` replaces both with a whole Zenoh
+configuration (TLS, access control), whose mode must be "router". It runs until SIGINT or
+SIGTERM and prints one line when it is up.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+import zenoh
+
+from service import validate
+from service.transport import TransportError, _zenoh_text
+
+RETRY = '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}'  # reconnect within ~1 s
+
+
+def router_config(listen: tuple[str, ...], connect: tuple[str, ...], lease_ms: int) -> zenoh.Config:
+    """A router's Zenoh configuration on explicit endpoints: no multicast scouting, a short
+    reconnect period, and `lease_ms` as its lease (how long it takes others to notice it gone)."""
+    c = zenoh.Config()
+    c.insert_json5("mode", '"router"')
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("connect/retry", RETRY)
+    c.insert_json5("transport/link/tx/lease", str(lease_ms))
+    return c
+
+
+def _endpoints(cfg: zenoh.Config, key: str) -> list[str]:
+    """listen/connect endpoints of a router config (a list, or Zenoh's per-mode map)."""
+    eps = json.loads(cfg.get_json(f"{key}/endpoints"))
+    return list(eps.get("router", [])) if isinstance(eps, dict) else list(eps)
+
+
+def _endpoint_arg(text: str) -> str:
+    problem = validate.endpoint(text)
+    if problem is not None:
+        raise argparse.ArgumentTypeError(f"{text!r} {problem}")
+    return text
+
+
+def add_router(sub) -> None:
+    p = sub.add_parser("router", help="a Zenoh router (a vehicle host's or the shore's)",
+                       description=__doc__.split("\n\n")[0])
+    p.add_argument("--listen", type=_endpoint_arg, action="append", default=[], metavar="EP",
+                   help="endpoint to listen on, e.g. tcp/0.0.0.0:7450 (repeat for more)")
+    p.add_argument("--connect", type=_endpoint_arg, action="append", default=[], metavar="EP",
+                   help="endpoint to keep connected to: another router or this vehicle's nodes (repeat)")
+    p.add_argument("--lease-ms", type=int, default=1000, metavar="MS",
+                   help="the router's lease: others notice it gone within ~1-2x this (default 1000; Zenoh's is 10000)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE.json5",
+                   help="a whole Zenoh configuration instead (TLS, access control); its mode must be router")
+    p.set_defaults(func=cmd_router)
+
+
+def cmd_router(args) -> int:
+    if args.config is not None:
+        if args.listen or args.connect:
+            print("phtrack router: error: --config replaces --listen and --connect: give one or the other", file=sys.stderr)
+            return 2
+        try:
+            cfg = zenoh.Config.from_file(str(args.config))
+        except zenoh.ZError as e:
+            print(f"phtrack router: error: {args.config}: not a valid Zenoh JSON5 config: {_zenoh_text(e)}", file=sys.stderr)
+            return 2
+        mode = json.loads(cfg.get_json("mode"))
+        if mode != "router":
+            print(f"phtrack router: error: {args.config}: mode is {mode!r}, must be \"router\"", file=sys.stderr)
+            return 2
+    else:
+        if not args.listen:
+            print("phtrack router: error: give at least one --listen endpoint (or --config)", file=sys.stderr)
+            return 2
+        if not 100 <= args.lease_ms <= 60000:
+            print(f"phtrack router: error: --lease-ms {args.lease_ms}: must be 100-60000", file=sys.stderr)
+            return 2
+        cfg = router_config(tuple(args.listen), tuple(args.connect), args.lease_ms)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        session = zenoh.open(cfg)
+    except zenoh.ZError as e:
+        text = _zenoh_text(e)
+        where = args.config or ", ".join(args.listen)
+        print(f"phtrack router: error: {TransportError(f'{where}: {text}')}", file=sys.stderr)
+        return 2
+    try:
+        print(f"router {session.info.zid()} listening on {', '.join(_endpoints(cfg, 'listen'))}; "
+              f"connecting to {', '.join(_endpoints(cfg, 'connect')) or 'nothing'}", flush=True)
+        last = None
+        while not stop.wait(1.0):
+            routers = sorted(str(z) for z in session.info.routers_zid())
+            if routers != last:
+                print(f"{time.strftime('%H:%M:%S')} routers linked: {len(routers)} {' '.join(routers)}", flush=True)
+                last = routers
+    finally:
+        session.close()
+    return 0
