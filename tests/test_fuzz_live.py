@@ -34,7 +34,7 @@ from sitl import System
 from conftest import ROOT
 
 SECONDS = 30.0
-BASELINE_S = 10.0
+BASELINE_S = 6.0
 RATE = 2000.0
 
 
@@ -143,7 +143,7 @@ def test_live_fuzz_while_tracking(tmp_path):
         assert s.cli("arm").returncode == 0
         assert s.cli("goto", "1", "0", "0", "--wait", "--tolerance", "0.05").returncode == 0
         assert s.cli("goto", "60", "3", "20").returncode == 0  # moving at 0.5 m/s for the whole run
-        time.sleep(5.0)  # up to speed
+        time.sleep(3.5)  # up to speed (the reference at 0.5 m/s in ~3 s)
         t_base = time.monotonic()
         time.sleep(BASELINE_S)  # the tracking error without the fuzzer, for comparison
         t_start, t_start_w = time.monotonic(), time.time()
