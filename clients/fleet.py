@@ -94,11 +94,10 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     if zc is not None and not zc.is_file():
         print(f"error: --zenoh-config: no such file: {zc}", file=sys.stderr)
         return 2
-    for ep in args.connect or ():
-        problem = validate.endpoint(ep)
-        if problem is not None:
-            print(f"error: --connect {ep!r} {problem}", file=sys.stderr)
-            return 2
+    problem = validate.endpoint_options(args.connect, ())
+    if problem is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        return 2
     session = open_session(ZenohConfig(listen=(), connect=tuple(args.connect or ALL_ENDPOINTS), config_file=zc))
     try:
         rows = survey(session, args.timeout, args.listen_s)

@@ -13,7 +13,6 @@ SIGTERM and prints one line when it is up.
 
 from __future__ import annotations
 
-import argparse
 import json
 import signal
 import sys
@@ -48,19 +47,12 @@ def _endpoints(cfg: zenoh.Config, key: str) -> list[str]:
     return list(eps.get("router", [])) if isinstance(eps, dict) else list(eps)
 
 
-def _endpoint_arg(text: str) -> str:
-    problem = validate.endpoint(text)
-    if problem is not None:
-        raise argparse.ArgumentTypeError(f"{text!r} {problem}")
-    return text
-
-
 def add_router(sub) -> None:
     p = sub.add_parser("router", help="a Zenoh router (a vehicle host's or the shore's)",
                        description=__doc__.split("\n\n")[0])
-    p.add_argument("--listen", type=_endpoint_arg, action="append", default=[], metavar="EP",
+    p.add_argument("--listen", action="append", default=[], metavar="EP",
                    help="endpoint to listen on, e.g. tcp/0.0.0.0:7450 (repeat for more)")
-    p.add_argument("--connect", type=_endpoint_arg, action="append", default=[], metavar="EP",
+    p.add_argument("--connect", action="append", default=[], metavar="EP",
                    help="endpoint to keep connected to: another router or this vehicle's nodes (repeat)")
     p.add_argument("--lease-ms", type=int, default=1000, metavar="MS",
                    help="the router's lease: others notice it gone within ~1-2x this (default 1000; Zenoh's is 10000)")
@@ -84,6 +76,10 @@ def cmd_router(args) -> int:
             print(f"phtrack router: error: {args.config}: mode is {mode!r}, must be \"router\"", file=sys.stderr)
             return 2
     else:
+        problem = validate.endpoint_options(args.connect, args.listen)
+        if problem is not None:
+            print(f"phtrack router: error: {problem}", file=sys.stderr)
+            return 2
         if not args.listen:
             print("phtrack router: error: give at least one --listen endpoint (or --config)", file=sys.stderr)
             return 2

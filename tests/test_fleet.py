@@ -43,6 +43,9 @@ def test_router_refuses_bad_arguments():
     assert r.returncode == 2 and "notaport" in r.stderr, r.stderr
     r = run("--listen", "tcp/127.0.0.1:1", "--lease-ms", "5")
     assert r.returncode == 2 and "100-60000" in r.stderr, r.stderr
+    r = subprocess.run([sys.executable, "-m", "clients.cli", "fleet", "--connect", "tcp/127.0.0.1"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and "--connect 'tcp/127.0.0.1' has no port" in r.stderr, r.stderr
 
 
 def _status(name: str, seq: int, mode: str, eta: list[float]) -> bytes:

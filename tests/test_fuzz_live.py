@@ -189,7 +189,6 @@ def test_live_fuzz_while_tracking(tmp_path):
     # the pose moving on (0.5 m/s) while a sample waits out a scheduling stall of this 2-core box.
     base = sorted(math.hypot(*st["error"][:2]) for t, st in s.obs.status if t_base <= t < t_start and st["error"])
     fuzzed = sorted(math.hypot(*st["error"][:2]) for st in during if st["error"])
-    print("DBG", [(round(t - t_base, 1), st["mode"], round(math.hypot(*st["error"][:2]), 3), [round(x, 2) for x in st["eta"]], st.get("saturated")) for t, st in s.obs.status if t_base - 6 <= t <= t_end and st["error"]])
     p95_base, p95, err = base[int(0.95 * len(base))], fuzzed[int(0.95 * len(fuzzed))], fuzzed[-1]
     # the fuzzer takes most of a core here, so samples wait longer: +3 mm is 6 ms more at 0.5 m/s
     assert p95 <= 2.0 * p95_base + 0.003 and err < 0.025, (p95_base, p95, err)
