@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+import tomllib
 from pathlib import Path
 
 from clients.launch import Process, daemon_config, free_port, sim_config, wait_for
@@ -188,6 +189,34 @@ class Observer:
     def close(self):
         self.session.close()
 
+
+# a stolen vCPU runs nothing, a SCHED_FIFO thread included: a 1 kHz loop loses about the stolen share
+# of its ticks (CI: 15 % steal, 868 Hz, 15 % missed). The rate tests allow 1.5x what the busiest CPU lost
+STEAL_FACTOR = 1.5
+
+
+def rate_bounds(rate_hz: float, stolen: float, rate_tol: float = 0.02, missed_max: float = 0.02) -> tuple[float, float]:
+    """(the lowest loop rate, the highest missed share) a loop keeps when `stolen` (0..1, bench.host.max_steal)
+    of its CPU went to the host: the quiet figures less STEAL_FACTOR x the steal, never below half the rate
+    (the tuned gains' certified minimum is far below; a host that steals that much cannot run the loop)."""
+    extra = STEAL_FACTOR * stolen
+    return max(0.5 * rate_hz, rate_hz * (1.0 - rate_tol - extra)), min(0.5, missed_max + extra)
+
+
+def _tuned_gains() -> dict[str, str]:
+    """The gains of configs/controller.realistic.toml (by phtrack tune, delay margin 162 ms), as daemon overrides.
+
+    The Appendix gains need >= 352 Hz: on this shared 2-core VM a few-ms stall of the 1 kHz loop (host steal
+    of up to 15 % of a core was measured) saturated all three DOF and left the vehicle 0.1-0.5 m off its
+    reference for a second, with or without the fuzzer (2 of 9 baselines had a p95 of 120-198 mm). The test
+    measures what the fuzzer does to the loop, so it flies gains a stall does not upset."""
+    g = tomllib.loads((ROOT / "configs" / "controller.realistic.toml").read_text())["gains"]
+    out = {f"gains.{k}": repr(list(g[k])) for k in ("K2", "K3", "D2", "D3")}
+    out.update({f"gains.Dd.{k}": repr([list(r) for r in g["Dd"][k]]) for k in ("linear", "speed")})
+    return out
+
+
+TUNED_GAINS = _tuned_gains()
 
 # [realtime] overrides for normal scheduling (clients.launch.configure syntax)
 NO_REALTIME = {"realtime.policy": '"other"', "realtime.priority": "0", "realtime.lock_memory": "false"}

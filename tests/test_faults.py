@@ -24,7 +24,7 @@ import pytest
 
 from clients.launch import wait_for
 from conftest import skip_unless_ci
-from sitl import NAV_TIMEOUT, Bus, Daemon, ScriptedPlant, System, daemon_config, free_port
+from sitl import NAV_TIMEOUT, TUNED_GAINS, Bus, Daemon, ScriptedPlant, System, daemon_config, free_port
 
 
 @pytest.fixture
@@ -108,31 +108,39 @@ def _step_wall_clock(seconds: float) -> None:
     time.clock_settime(time.CLOCK_REALTIME, time.time() + seconds)
 
 
-def test_wall_clock_steps_do_not_disturb_the_loop(system):
+def test_wall_clock_steps_do_not_disturb_the_loop(tmp_path):
     try:
         _step_wall_clock(0.0)
     except PermissionError:
         skip_unless_ci("setting CLOCK_REALTIME needs CAP_SYS_TIME")
-    assert system.cli("arm").returncode == 0
-    assert system.cli("goto", "1", "0", "0", "--wait", "--tolerance", "0.05").returncode == 0
-    t0 = time.monotonic()
+    # the tuned gains (as test_fuzz_live): with the Appendix gains a few-ms stall of a busy host saturates and
+    # takes the vehicle several cm off (CI: 6.5 cm), which a clock step would not be told from
+    system = System(tmp_path, f"wc{int(time.monotonic() * 1000) % 10**6}", daemon_overrides=TUNED_GAINS)
     stepped = 0.0
     try:
-        for step in (3600.0, -3600.0):
-            _step_wall_clock(step)
-            stepped += step
-            t_step = time.monotonic()
-            # status keeps coming (its stamps are on the new wall clock) and the vehicle is held
-            wait_for(lambda: sum(1 for t, _ in system.obs.status if t > t_step) >= 5, 5.0, "status after the clock step")
-            # a setpoint after the step is taken: the CLI, the bus stamps and the gate all agree
-            r = system.cli("goto", "1", "0.5" if step > 0 else "0", "0", "--wait", "--tolerance", "0.05")
-            assert r.returncode == 0 and "arrived" in r.stdout, r.stdout + r.stderr
+        assert system.cli("arm").returncode == 0
+        assert system.cli("goto", "1", "0", "0", "--wait", "--tolerance", "0.05").returncode == 0
+        t0 = time.monotonic()
+        try:
+            for step in (3600.0, -3600.0):
+                _step_wall_clock(step)
+                stepped += step
+                t_step = time.monotonic()
+                # status keeps coming (its stamps are on the new wall clock) and the vehicle is held
+                wait_for(lambda: sum(1 for t, _ in system.obs.status if t > t_step) >= 5, 5.0, "status after the clock step")
+                # a setpoint after the step is taken: the CLI, the bus stamps and the gate all agree
+                r = system.cli("goto", "1", "0.5" if step > 0 else "0", "0", "--wait", "--tolerance", "0.05")
+                assert r.returncode == 0 and "arrived" in r.stdout, r.stdout + r.stderr
+        finally:
+            _step_wall_clock(-stepped)
+        t_end = time.monotonic()
     finally:
-        _step_wall_clock(-stepped)
-    modes = [s["mode"] for t, s in system.obs.status if t > t0]
-    assert modes and set(modes) <= {"ACTIVE", "HOLD"}, sorted(set(modes))
+        system.close()
+    modes = sorted({(s["mode"], s["reason"]) for t, s in system.obs.status if t0 < t < t_end})
+    assert modes and {m for m, _ in modes} <= {"ACTIVE", "HOLD"}, modes
     last = system.obs.status[-1][1]
     lost = sum(last["rejected"].get("nav", {}).values())
     assert lost < 50, last["rejected"]  # only what was in flight at each step
-    assert max(math.hypot(*s["error"][:2]) for t, s in system.obs.status if t > t0 and s["error"]) < 0.05
-    print(f"wall clock +-1 h: nav samples lost {lost}, modes {sorted(set(modes))}")
+    err = max(math.hypot(*s["error"][:2]) for t, s in system.obs.status if t0 < t < t_end and s["error"])
+    print(f"wall clock +-1 h: nav samples lost {lost}, modes {modes}, tracking error max {err * 1e3:.1f} mm")
+    assert err < 0.05, err

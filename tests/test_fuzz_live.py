@@ -3,7 +3,8 @@ real plant, real time), `phtrack fuzz` floods every key the daemon listens on (n
 setpoint, control, params) with invalid payloads for 30 s at 2000 per second.
 
 Pass, all of it measured on the running processes:
-- the loop keeps its rate (ticks per second within 2 % of 1 kHz, missed deadlines < 2 %);
+- the loop keeps its rate (ticks per second within 2 % of 1 kHz, missed deadlines < 2 %,
+  both widened by 1.5x the share of a CPU the host stole: sitl.rate_bounds);
 - every command on the bus (cmd/wrench, cmd/thrusters) decodes, is finite and is within
   what the thrusters can give;
 - the daemon never leaves ACTIVE/HOLD; the tracking error's p95 stays within twice (+3 mm)
@@ -21,15 +22,15 @@ import math
 import os
 import random
 import time
-import tomllib
 
+from bench import host
 from bench.soak import mem_kib
 from clients.fuzz import payload_for
 from clients.launch import Process, wait_for
 from service import bus
 from service.config import ConfigError, gains_with, load_daemon
 from service.envelope import refusal
-from sitl import System
+from sitl import TUNED_GAINS, System, rate_bounds
 
 from conftest import ROOT
 
@@ -38,20 +39,6 @@ BASELINE_S = 6.0
 RATE = 2000.0
 
 
-def _tuned_gains() -> dict[str, str]:
-    """The gains of configs/controller.realistic.toml (by phtrack tune, delay margin 162 ms), as daemon overrides.
-
-    The Appendix gains need >= 352 Hz: on this shared 2-core VM a few-ms stall of the 1 kHz loop (host steal
-    of up to 15 % of a core was measured) saturated all three DOF and left the vehicle 0.1-0.5 m off its
-    reference for a second, with or without the fuzzer (2 of 9 baselines had a p95 of 120-198 mm). The test
-    measures what the fuzzer does to the loop, so it flies gains a stall does not upset."""
-    g = tomllib.loads((ROOT / "configs" / "controller.realistic.toml").read_text())["gains"]
-    out = {f"gains.{k}": repr(list(g[k])) for k in ("K2", "K3", "D2", "D3")}
-    out.update({f"gains.Dd.{k}": repr([list(r) for r in g["Dd"][k]]) for k in ("linear", "speed")})
-    return out
-
-
-TUNED_GAINS = _tuned_gains()
 
 
 def test_every_generated_payload_is_refused():
@@ -153,6 +140,7 @@ def test_live_fuzz_while_tracking(tmp_path):
             assert before["realtime"] is True and sim_rt is True, (before["realtime"], sim_rt)
         fuzz = Process(["fuzz", "--vehicle", s.name, "--connect", f"tcp/127.0.0.1:{s.ctl}",
                         "--seconds", str(SECONDS), "--rate", str(RATE), "--seed", "3"])
+        cpu0 = host.snapshot()
         rss = []  # (s since start, KiB), sampled once a second while the fuzzer runs
         while fuzz.proc.poll() is None and time.monotonic() - t_start < SECONDS + 30:
             kib = mem_kib(s.daemon.proc.pid)["rss"]
@@ -162,6 +150,7 @@ def test_live_fuzz_while_tracking(tmp_path):
         assert fuzz.proc.wait(10) == 0, fuzz.output()
         summary = json.loads(fuzz.lines[-1])
         t_end, t_end_w = time.monotonic(), time.time()
+        stolen = host.max_steal(cpu0, host.snapshot())
         after = wait_for(lambda: next((st for t, st in s.obs.status if t > t_end + 0.3), None), 3.0, "a status after")
     finally:
         if fuzz is not None:
@@ -176,7 +165,8 @@ def test_live_fuzz_while_tracking(tmp_path):
     span = after["uptime_s"] - before["uptime_s"]
     ticks = after["ticks"] - before["ticks"]
     missed = after["missed_deadlines"] - before["missed_deadlines"]
-    assert abs(ticks / span - 1000.0) < 20.0 and missed / ticks < 0.02, (ticks / span, missed / ticks)
+    low_hz, missed_max = rate_bounds(1000.0, stolen)
+    assert low_hz < ticks / span < 1020.0 and missed / ticks < missed_max, (ticks / span, missed / ticks, stolen)
     # commands: counted over the flood only, second by second, so a silent stretch cannot hide in a total
     assert not bad, bad[:5]
     seconds = range(int(t_start_w) + 1, int(t_end_w))
@@ -203,5 +193,5 @@ def test_live_fuzz_while_tracking(tmp_path):
     assert growth < 512, rss
     print(f"\nfuzz: {summary['payloads']} payloads in {summary['seconds']:.1f} s ({summary['rate_hz']:.0f}/s) "
           f"{summary['sent_per_key']}; commands {commands}, the slowest second {min(per_second.get(k, 0) for k in seconds)}; loop {ticks / span:.1f} Hz, missed {missed / ticks:.3%}; "
-          f"tracking error p95 {p95 * 1e3:.2f} mm (without fuzz {p95_base * 1e3:.2f}), max {err * 1e3:.2f} mm; daemon RSS {rss[0][1]} -> {rss[-1][1]} KiB "
+          f"host steal {stolen:.1%}; tracking error p95 {p95 * 1e3:.2f} mm (without fuzz {p95_base * 1e3:.2f}), max {err * 1e3:.2f} mm; daemon RSS {rss[0][1]} -> {rss[-1][1]} KiB "
           f"(+{growth} KiB after 10 s)")

@@ -5,7 +5,9 @@ both with the shipped `[realtime]` (their tick and step threads SCHED_FIFO 20, m
 Pass, measured on the running processes over the LOAD_S seconds under load:
 - the daemon never leaves ACTIVE (every status the observer received);
 - the daemon keeps its 1 kHz: ticks per second of its own uptime within 2 %, missed
-  deadlines < MISSED_MAX; the plant's missed steps < MISSED_MAX too;
+  deadlines < MISSED_MAX; the plant's missed steps < MISSED_MAX too. Less what the host
+  took: on a VM whose vCPUs are stolen (/proc/stat, the busiest CPU) both bounds widen by
+  1.5x the steal (sitl.rate_bounds; CI once saw 15 % steal, 868 Hz, 12-15 % missed);
 - both report `realtime: true` (else this test would measure nothing).
 Needs root (SCHED_FIFO); under CI=true it fails instead of skipping.
 
@@ -21,9 +23,10 @@ from __future__ import annotations
 import os
 import time
 
+from bench import host
 from bench.daemon import busy_load
 from clients.launch import wait_for
-from sitl import System
+from sitl import System, rate_bounds
 
 from conftest import skip_unless_ci
 
@@ -53,8 +56,10 @@ def test_tracking_holds_its_rate_while_every_core_is_busy(tmp_path):
             t_start = time.monotonic()
             before = _first_after(s.obs.status, t_start, "a daemon status under load")
             sim_before = _first_after(s.obs.sim, t_start, "a plant status under load")
+            cpu0 = host.snapshot()
             time.sleep(LOAD_S)
             t_end = time.monotonic()
+            stolen = host.max_steal(cpu0, host.snapshot())
             after = _first_after(s.obs.status, t_end, "a daemon status at the end")
             sim_after = _first_after(s.obs.sim, t_end, "a plant status at the end")
             t_after = time.monotonic()
@@ -68,10 +73,12 @@ def test_tracking_holds_its_rate_while_every_core_is_busy(tmp_path):
     missed = after["missed_deadlines"] - before["missed_deadlines"]
     steps = sim_after["steps"] - sim_before["steps"]
     sim_missed = sim_after["missed_deadlines"] - sim_before["missed_deadlines"]
+    low_hz, missed_max = rate_bounds(RATE_HZ, stolen, 0.02, MISSED_MAX)
     print(f"\nload: {n} busy processes, {span:.1f} s: daemon {ticks / span:.1f} Hz, missed {missed / ticks:.3%}; "
-          f"plant {steps} steps, missed {sim_missed / max(1, steps):.3%}; modes {modes}")
+          f"plant {steps} steps, missed {sim_missed / max(1, steps):.3%}; modes {modes}; "
+          f"host steal {stolen:.1%} (bounds {low_hz:.0f} Hz, missed {missed_max:.1%})")
     assert before["realtime"] is True and sim_before["realtime"] is True, (before["realtime"], sim_before["realtime"])
     assert len(during) >= 0.8 * LOAD_S * 5, len(during)  # the status at 5 Hz: the observer heard the whole run
     assert {st["mode"] for st in during} == {"ACTIVE"}, modes
-    assert abs(ticks / span - RATE_HZ) < 0.02 * RATE_HZ and missed / ticks < MISSED_MAX, (ticks / span, missed / ticks)
-    assert sim_missed / steps < MISSED_MAX, (steps, sim_missed)
+    assert low_hz < ticks / span < 1.02 * RATE_HZ and missed / ticks < missed_max, (ticks / span, missed / ticks, stolen)
+    assert sim_missed / steps < missed_max, (steps, sim_missed, stolen)
