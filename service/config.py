@@ -232,7 +232,7 @@ def _check_thrust_rank(doc: Section, thrusters: tuple[Thruster, ...], dof: tuple
 
 
 _DAEMON_SECTIONS = {"controller", "gains", "watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh",
-                    "realtime"}
+                    "realtime", "operator"}
 _CONTROLLER_KEYS = {"rate_hz", "name", "vehicle", "nav_rate_hz", "output", "clock", "nav_delay_s", "plant_gain"}
 
 
@@ -329,6 +329,17 @@ class WatchdogConfig:
 
 
 @dataclass(frozen=True)
+class OperatorConfig:
+    """[operator]: what the vehicle does without its operator (the shore's presence token, docs/fleet.md)."""
+
+    timeout_s: float  # without phtrack/<name>/alive/shore this long -> on_loss; 0: not watched
+    on_loss: str  # "continue" (keep the goal or path) | "hold" (station-keep where it is) | "surface" (4-DOF: depth 0 here)
+
+
+OPERATOR_ON_LOSS = ("continue", "hold", "surface")
+
+
+@dataclass(frozen=True)
 class ReferenceModelConfig:
     omega: float
     zeta: float
@@ -381,6 +392,7 @@ class DaemonConfig:
     rc: RcConfig
     zenoh: ZenohConfig
     realtime: RealtimeConfig
+    operator: OperatorConfig
 
 
 def choice(sec: Section, key: str, allowed: tuple[str, ...]) -> str:
@@ -503,7 +515,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     doc.check_keys(_DAEMON_SECTIONS)
     ctl_sec = doc.sub("controller")
     ctl_sec.check_keys(_CONTROLLER_KEYS)
-    for section in ("watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh"):
+    for section in ("watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh", "operator"):
         doc.get(section)
     vehicle_file = (path.parent / ctl_sec.string("vehicle")).resolve()
     vehicle = load_vehicle(vehicle_file)
@@ -576,6 +588,12 @@ def load_daemon(path: str | Path) -> DaemonConfig:
                       f"(>= {5.0 / nav_rate_hz:g} s), got {watchdog.nav_rate_window_s:g}")
     if not vehicle.thrusters:
         raise ConfigError(f"{vehicle_file}: thrusters: the daemon needs at least three [[thrusters]]")
+    op = doc.sub("operator")
+    op.check_keys({"timeout_s", "on_loss"})
+    operator = OperatorConfig(timeout_s=op.number("timeout_s", 0.0, 86400.0), on_loss=choice(op, "on_loss", OPERATOR_ON_LOSS))
+    if operator.on_loss == "surface" and "heave" not in vehicle.dof:
+        raise op.error("on_loss", f"\"surface\" needs a vehicle with heave; {vehicle_file} has {', '.join(vehicle.dof)} "
+                       "(use continue or hold)")
     if ctl_sec.get("output") == "rc":
         from service.rc_map import make_rc_map
 
@@ -601,4 +619,5 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         rc=rc_cfg,
         zenoh=zenoh_section(path, doc.get("zenoh")),
         realtime=realtime_section(path, doc),
+        operator=operator,
     )

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from service import modes
 from service.allocation import Allocation, Allocator, allocate
 from service.bus import Goal, Nav, Path, ReferenceSample, VehicleState
-from service.config import WatchdogConfig
+from service.config import OperatorConfig, WatchdogConfig
 from service.envelope import Envelope, limit
 from service.law import LawParams, integrate_z3, tracking_law, wrap_angle
 from service.rc_map import RcMap, make_rc_map, map_wrench, neutral
@@ -58,6 +58,7 @@ class CoreConfig:
     envelope: Envelope  # the reference handed to the law is kept within its limits
     min_nav_rate_hz: float  # the stability certificate's minimum; a slower nav stream -> FAILSAFE
     zero: Vec3 = ZERO  # n zeros, n the vehicle's DOF
+    operator: OperatorConfig = OperatorConfig(0.0, "continue")  # the daemon's is its file's; a hand-built one: not watched
 
     @property
     def n(self) -> int:
@@ -76,15 +77,16 @@ class Inputs:
     overrun: bool = False  # this tick started after its deadline + one period
     nav_rate_hz: float | None = None  # measured nav rate (service.watchdog.RateWindow), None: not known yet
     vehicle: VehicleState | None = None  # the vehicle as the MAVLink bridge sees it; None: no bridge
+    shore_gone_t: float | None = None  # monotonic time the shore's presence went (or the start, never seen); None: present
 
     def __init__(self, now: float, nav: Nav | None, nav_fresh: Freshness, setpoint, setpoint_rx: float,
                  guidance: Freshness, requests: tuple[tuple[int, str], ...] = (), overrun: bool = False,
-                 nav_rate_hz: float | None = None, vehicle: VehicleState | None = None):
+                 nav_rate_hz: float | None = None, vehicle: VehicleState | None = None, shore_gone_t: float | None = None):
         # the generated frozen __init__ sets each of the ten fields through object.__setattr__;
         # this one builds the same (still frozen) instance in one dict update, every tick
         self.__dict__.update(now=now, nav=nav, nav_fresh=nav_fresh, setpoint=setpoint, setpoint_rx=setpoint_rx,
                              guidance=guidance, requests=requests, overrun=overrun, nav_rate_hz=nav_rate_hz,
-                             vehicle=vehicle)
+                             vehicle=vehicle, shore_gone_t=shore_gone_t)
 
 
 @dataclass(frozen=True)
@@ -114,6 +116,7 @@ class CoreState:
     vehicle_fault: bool = False  # in FAILSAFE because of the vehicle (disarmed, other mode, other pilot)
     vehicle_latched: bool = False  # ... and only an explicit arm ends it (another pilot, a disarm not asked for)
     vehicle_bad_t: float = -math.inf  # the last tick the vehicle was not ours to command
+    operator_lost: bool = False  # [operator] on_loss applied for this absence of the shore (once per absence)
 
 
 @dataclass(frozen=True)
@@ -350,6 +353,28 @@ def _guidance(s: CoreState, inp: Inputs, w: WatchdogConfig, transitions: list) -
     return s
 
 
+def _operator(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> CoreState:
+    """Without the shore for [operator] timeout_s while armed: on_loss, once per absence (a new goal after it is obeyed).
+
+    continue: nothing changes (goals and paths never go stale); hold: HOLD where it is; surface (4-DOF): a goal
+    at the envelope's depth_min_m (the shallowest it commands) above where it is, heading kept."""
+    op = cfg.operator
+    if inp.shore_gone_t is None:
+        return replace(s, operator_lost=False) if s.operator_lost else s
+    if s.operator_lost or s.mode not in modes.ARMED or inp.now - inp.shore_gone_t < op.timeout_s:
+        return s
+    s = replace(s, operator_lost=True)
+    if op.on_loss == "hold":
+        return _enter(s, "operator_lost", inp.now, inp.nav, transitions)
+    if op.on_loss == "surface" and inp.nav is not None:
+        eta = inp.nav.eta
+        s = _enter(s, "operator_surface", inp.now, inp.nav, transitions)
+        # eta = (N, E, D, psi) on a 4-DOF vehicle (config: surface needs heave, and a 4-DOF envelope a depth band)
+        return replace(s, goal=(eta[0], eta[1], cfg.envelope.depth_min_m or 0.0, eta[3]), goal_speed=None, source="goal", path=None,
+                       hold_after_guidance_loss=False)
+    return s
+
+
 def _extrapolated(sp: ReferenceSample, age: float) -> RefState:
     """An external reference sample (eta*, eta*', eta*'' of eqs 9-12) carried `age` seconds on at constant eta*''."""
     a = max(0.0, age)
@@ -467,6 +492,8 @@ def tick(state: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, Out
     s = _supervise(s, inp, cfg.watchdog, nav_fresh, nav_ok, transitions)
     s = _take_setpoint(s, inp, transitions)
     s = _guidance(s, inp, cfg.watchdog, transitions)
+    if cfg.operator.timeout_s > 0.0:
+        s = _operator(s, inp, cfg, transitions)
     if s.mode in modes.ARMED and inp.nav is not None:
         # the only event _track raises is "fault" (-> FAILSAFE): its RC output is never the neutral sticks
         s, tau_c, hdz, alloc, pwm, integrating = _track(s, inp, cfg, transitions)
@@ -500,4 +527,5 @@ def make_core_config(cfg, law: LawParams | None = None, min_nav_rate_hz: float =
         envelope=cfg.envelope,
         min_nav_rate_hz=min_nav_rate_hz,
         zero=(0.0,) * cfg.vehicle.n,
+        operator=cfg.operator,
     )

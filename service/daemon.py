@@ -125,6 +125,11 @@ class Controller:
         self.sp_gate = bus.Gate()
         self.vehicle: bus.VehicleState | None = None  # from the MAVLink bridge's status (output = "rc")
         self.vehicle_gate = bus.Gate()
+        # [operator]: the shore's presence (a liveliness token), set by Zenoh's thread, turned into a time by the tick
+        self.watch_shore = cfg.operator.timeout_s > 0.0
+        self.shore_present = False
+        self.shore_gone_t: float | None = None
+        self.shore_changes = 0
         self.setpoint_refused: tuple[str, int, str] | None = None  # (src, seq, reason) of the last refused
         self.rejected: dict[str, dict[str, int]] = defaultdict(lambda: defaultdict(int))
         self._rejected_lock = threading.Lock()
@@ -363,8 +368,12 @@ class Controller:
                 reqs.append(self._requests.get_nowait())
             except queue.Empty:
                 break
+        if self.shore_present:
+            self.shore_gone_t = None
+        elif self.shore_gone_t is None:
+            self.shore_gone_t = now  # in the tick's time base (virtual in lockstep)
         inp = Inputs(now, self.nav, self.nav_fresh, self.setpoint, self.setpoint_rx, self.guidance, tuple(reqs), overrun,
-                     self.nav_rate.rate(now), self.vehicle)
+                     self.nav_rate.rate(now), self.vehicle, self.shore_gone_t if self.watch_shore else None)
         state, out = tick(self.state, inp, cfg)
         self.state, self.out = state, out
         nav_seq = inp.nav.env.seq if inp.nav is not None else -1
@@ -458,6 +467,8 @@ class Controller:
             "nav_rate_hz": self.nav_rate.rate(self.vnow if self.lockstep else now),
             "nav_rate_min_hz": self.core_cfg.min_nav_rate_hz,
             "nav_delay_certified_ms": self.cfg.controller.nav_delay_s * 1e3,  # nav_age_ms p99 above it: outside the certificate
+            "operator": ({"shore": self.shore_present, "on_loss": self.cfg.operator.on_loss, "timeout_s": self.cfg.operator.timeout_s,
+                          "lost": s.operator_lost, "changes": self.shore_changes} if self.watch_shore else None),
         }
 
     def _rejected_snapshot(self) -> dict:
@@ -494,6 +505,16 @@ class Controller:
         self.queryables = [self.session.declare_queryable(k.control, self.on_control),
                            self.session.declare_queryable(k.params, self.on_params)]
         self.token = self.session.liveliness().declare_token(k.alive("controller"))
+        if self.watch_shore:
+            self.shore_sub = self.session.liveliness().declare_subscriber(k.alive("shore"), self.on_shore, history=True)
+
+    def on_shore(self, sample) -> None:
+        """The shore's presence token appeared (PUT) or went (DELETE: its router gone, or the link to it cut)."""
+        present = sample.kind == zenoh.SampleKind.PUT
+        if present != self.shore_present:
+            self.shore_present = present
+            self.shore_changes += 1
+            log.warning("shore %s (%s)", "present" if present else "gone", sample.key_expr)
 
     async def run(self, certificate: str | None = None) -> int:
         loop = asyncio.get_running_loop()

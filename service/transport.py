@@ -32,7 +32,7 @@ class TransportError(ConfigError):
     """A session that cannot open as configured: one line naming the endpoint or file and what to change."""
 
 
-def _zenoh_text(e: Exception) -> str:
+def zenoh_error_text(e: Exception) -> str:
     """Zenoh's message on one line, without its Rust source locations."""
     text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e))
     return " ".join(text.split())
@@ -48,7 +48,7 @@ def zenoh_config(zc: ZenohConfig, where: str = "") -> zenoh.Config:
         except zenoh.ZError as e:
             key = "config_file " if where else ""  # where: a TOML file's [zenoh] section, whose config_file it is
             raise TransportError(f"{pre}{key}{zc.config_file}: not a valid Zenoh JSON5 config (fix the file or "
-                                 f"point to another): {_zenoh_text(e)}") from None
+                                 f"point to another): {zenoh_error_text(e)}") from None
     c = zenoh.Config()
     c.insert_json5("mode", '"peer"')
     c.insert_json5("scouting/multicast/enabled", "false")
@@ -63,7 +63,7 @@ def zenoh_config(zc: ZenohConfig, where: str = "") -> zenoh.Config:
                 try:
                     c.insert_json5(f"{key}/endpoints", json.dumps([ep]))
                 except zenoh.ZError as e:
-                    problem = f"is refused by Zenoh ({_zenoh_text(e)})"
+                    problem = f"is refused by Zenoh ({zenoh_error_text(e)})"
             if problem is not None:
                 raise TransportError(f"{pre}{key} endpoint {ep!r} {problem}")
         c.insert_json5(f"{key}/endpoints", json.dumps(list(eps)))
@@ -78,7 +78,7 @@ def open_session(zc: ZenohConfig, where: str = "") -> zenoh.Session:
         return zenoh.open(cfg)
     except zenoh.ZError as e:
         pre = f"{where} " if where else ""
-        text = _zenoh_text(e)
+        text = zenoh_error_text(e)
         m = re.search(r"listener bound to (\S+?):? \[", text)
         if m is not None or "listener" in text:
             ep = m.group(1) if m else ", ".join(zc.listen)

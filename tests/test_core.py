@@ -43,6 +43,7 @@ class Loop:
         self.nav_fresh, self.guidance = Freshness(), Freshness()
         self.nav, self.setpoint, self.setpoint_rx = None, None, -math.inf
         self.nav_on, self.requests, self.log = True, [], []
+        self.shore_gone_t = None  # [operator]: when the shore's presence went (None: present)
 
     def env(self):
         self.seq += 1
@@ -63,7 +64,7 @@ class Loop:
             if stream is not None:
                 self.reference(*stream(self.t))
             inp = Inputs(self.t, self.nav, self.nav_fresh, self.setpoint, self.setpoint_rx, self.guidance,
-                         tuple(self.requests), overrun)
+                         tuple(self.requests), overrun, shore_gone_t=self.shore_gone_t)
             self.requests = []
             self.state, out = tick(self.state, inp, self.cfg)
             self.log.append((self.t, self.state.mode, out, self.x))
