@@ -284,6 +284,9 @@ def build_parser() -> argparse.ArgumentParser:
     from clients.fleet import add_parser as add_fleet
 
     add_fleet(sub)
+    from clients.fleet_config import add_parser as add_fleet_config
+
+    add_fleet_config(sub)
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["core", "daemon", "soak", "ardusub"])

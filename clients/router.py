@@ -7,8 +7,10 @@ stay on that mesh), the shore host one that connects to every vehicle's router.
 
 The router listens on `--listen` and keeps trying `--connect` (another router, or the
 vehicle's peers) until they answer; `--config FILE.json5` replaces both with a whole Zenoh
-configuration (TLS, access control), whose mode must be "router". It runs until SIGINT or
-SIGTERM and prints one line when it is up.
+configuration (TLS, access control; `phtrack fleet-config` writes them), whose mode must be
+"router". `--presence VEHICLE` (repeatable) declares the liveliness token
+phtrack/<VEHICLE>/alive/shore while it runs: the shore router tells each vehicle its shore is
+there. It runs until SIGINT or SIGTERM and prints one line when it is up.
 """
 
 from __future__ import annotations
@@ -22,10 +24,10 @@ from pathlib import Path
 
 import zenoh
 
-from service import validate
-from service.transport import TransportError, _zenoh_text
-
-RETRY = '{"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}'  # reconnect within ~1 s
+from service import bus, validate
+from service.config import ZenohConfig
+from service.fleet_config import RETRY
+from service.transport import TransportError, zenoh_config, zenoh_error_text
 
 
 def router_config(listen: tuple[str, ...], connect: tuple[str, ...], lease_ms: int) -> zenoh.Config:
@@ -36,7 +38,7 @@ def router_config(listen: tuple[str, ...], connect: tuple[str, ...], lease_ms: i
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    c.insert_json5("connect/retry", RETRY)
+    c.insert_json5("connect/retry", json.dumps(RETRY))
     c.insert_json5("transport/link/tx/lease", str(lease_ms))
     return c
 
@@ -58,54 +60,66 @@ def add_router(sub) -> None:
                    help="the router's lease: others notice it gone within ~1-2x this (default 1000; Zenoh's is 10000)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE.json5",
                    help="a whole Zenoh configuration instead (TLS, access control); its mode must be router")
+    p.add_argument("--presence", action="append", default=[], metavar="VEHICLE",
+                   help="declare the liveliness token phtrack/VEHICLE/alive/shore while running (repeat; the shore's)")
     p.set_defaults(func=cmd_router)
 
 
-def cmd_router(args) -> int:
+def _config(args) -> zenoh.Config | str:
+    """The router's Zenoh configuration from the arguments, or what is wrong with them (one line)."""
     if args.config is not None:
         if args.listen or args.connect:
-            print("phtrack router: error: --config replaces --listen and --connect: give one or the other", file=sys.stderr)
-            return 2
+            return "--config replaces --listen and --connect: give one or the other"
         try:
-            cfg = zenoh.Config.from_file(str(args.config))
-        except zenoh.ZError as e:
-            print(f"phtrack router: error: {args.config}: not a valid Zenoh JSON5 config: {_zenoh_text(e)}", file=sys.stderr)
-            return 2
+            cfg = zenoh_config(ZenohConfig(listen=(), connect=(), config_file=args.config))
+        except TransportError as e:  # the file is missing or Zenoh refuses it
+            return str(e)
         mode = json.loads(cfg.get_json("mode"))
         if mode != "router":
-            print(f"phtrack router: error: {args.config}: mode is {mode!r}, must be \"router\"", file=sys.stderr)
-            return 2
-    else:
-        problem = validate.endpoint_options(args.connect, args.listen)
-        if problem is not None:
-            print(f"phtrack router: error: {problem}", file=sys.stderr)
-            return 2
-        if not args.listen:
-            print("phtrack router: error: give at least one --listen endpoint (or --config)", file=sys.stderr)
-            return 2
-        if not 100 <= args.lease_ms <= 60000:
-            print(f"phtrack router: error: --lease-ms {args.lease_ms}: must be 100-60000", file=sys.stderr)
-            return 2
-        cfg = router_config(tuple(args.listen), tuple(args.connect), args.lease_ms)
+            return f"{args.config}: mode is {mode!r}, must be \"router\""
+        return cfg
+    problem = validate.endpoint_options(args.connect, args.listen)
+    if problem is not None:
+        return problem
+    if not args.listen:
+        return "give at least one --listen endpoint (or --config)"
+    if not 100 <= args.lease_ms <= 60000:
+        return f"--lease-ms {args.lease_ms}: must be 100-60000"
+    return router_config(tuple(args.listen), tuple(args.connect), args.lease_ms)
+
+
+def cmd_router(args) -> int:
+    try:
+        presence = [bus.Keys(v).alive("shore") for v in args.presence]
+    except ValueError as e:
+        print(f"phtrack router: error: --presence: {e}", file=sys.stderr)
+        return 2
+    cfg = _config(args)
+    if isinstance(cfg, str):
+        print(f"phtrack router: error: {cfg}", file=sys.stderr)
+        return 2
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     try:
         session = zenoh.open(cfg)
     except zenoh.ZError as e:
-        text = _zenoh_text(e)
-        where = args.config or ", ".join(args.listen)
-        print(f"phtrack router: error: {TransportError(f'{where}: {text}')}", file=sys.stderr)
+        print(f"phtrack router: error: {args.config or ', '.join(args.listen)}: the router cannot open: {zenoh_error_text(e)}",
+              file=sys.stderr)
         return 2
     try:
+        tokens = [session.liveliness().declare_token(k) for k in presence]
         print(f"router {session.info.zid()} listening on {', '.join(_endpoints(cfg, 'listen'))}; "
-              f"connecting to {', '.join(_endpoints(cfg, 'connect')) or 'nothing'}", flush=True)
+              f"connecting to {', '.join(_endpoints(cfg, 'connect')) or 'nothing'}"
+              + (f"; presence {', '.join(presence)}" if presence else ""), flush=True)
         last = None
         while not stop.wait(1.0):
             routers = sorted(str(z) for z in session.info.routers_zid())
             if routers != last:
                 print(f"{time.strftime('%H:%M:%S')} routers linked: {len(routers)} {' '.join(routers)}", flush=True)
                 last = routers
+        for t in tokens:
+            t.undeclare()
     finally:
         session.close()
     return 0

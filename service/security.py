@@ -20,6 +20,11 @@ it arrives). Everything else is denied, from anyone.
 `configs/security/make_certs.sh` makes the certificates and calls `main` to write one
 `<identity>.json5` per identity next to them; a process uses its file through
 `[zenoh] config_file` (daemon, plant, bridge) or `--zenoh-config` (the CLI).
+
+The table is per role; `acl` maps roles to CNs (here each role's own name) and
+`access_control` builds any such section from {CN: grants}: service/fleet_config.py uses
+both for a fleet, where the CNs carry the vehicle's name (`<v>-controller`, ...) and the
+vehicle's router holds the CLI's role on its nodes (docs/fleet.md).
 """
 
 from __future__ import annotations
@@ -39,7 +44,7 @@ DEFAULT_PORTS = (7447, 7448, 7449)
 
 
 def grants(vehicle: str) -> dict[str, dict[str, list[str]]]:
-    """What each identity may send a node, as key expressions per kind (see the module's table)."""
+    """What each role may send a node, as key expressions per kind (see the module's table)."""
     p = f"phtrack/{vehicle}"
     return {
         "controller": {"put": [f"{p}/cmd/**", f"{p}/status", f"{p}/reference"], "query": [f"{p}/bridge/control"],
@@ -55,33 +60,48 @@ def grants(vehicle: str) -> dict[str, dict[str, list[str]]]:
 
 
 # Zenoh message types per kind of grant, all on ingress (from the identity to this node)
-_MESSAGES = {"put": ["put", "delete"], "query": ["query"], "serve": ["declare_queryable", "reply"],
-             "token": ["liveliness_token"]}
+MESSAGES = {"put": ["put", "delete"], "query": ["query"], "serve": ["declare_queryable", "reply"],
+            "token": ["liveliness_token"]}
+READ = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
+SEND = ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable", "liveliness_token",
+        "declare_liveliness_subscriber", "liveliness_query"]
 
 
-def acl(vehicle: str) -> dict:
-    """The `access_control` section every identity's config carries: default deny, the grants allowed."""
-    p = f"phtrack/{vehicle}"
+def access_control(by_cn: dict[str, dict[str, list[str]]], read: list[str], send: list[str],
+                   relay: list[str] | tuple[str, ...] = ()) -> dict:
+    """An `access_control` section: default deny; every CN of `by_cn` may read (declare subscribers,
+    liveliness subscribers and queries: READ) on the key expressions `read`; this end sends anything on
+    `send` (egress) and passes READ declarations on over `relay` (a router: what the far side reads);
+    and each CN's grants (kind -> key expressions, kinds of MESSAGES) are allowed on ingress from it."""
     rules = [
-        {"id": "read", "permission": "allow", "flows": ["ingress"], "key_exprs": [f"{p}/**"],
-         "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]},
-        {"id": "send", "permission": "allow", "flows": ["egress"], "key_exprs": [f"{p}/**"],
-         "messages": ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable",
-                      "liveliness_token", "declare_liveliness_subscriber", "liveliness_query"]},
+        {"id": "read", "permission": "allow", "flows": ["ingress"], "key_exprs": list(read), "messages": list(READ)},
+        {"id": "send", "permission": "allow", "flows": ["egress"], "key_exprs": list(send), "messages": list(SEND)},
     ]
-    policies = [{"rules": ["read", "send"], "subjects": ["authenticated"]}]
-    for ident, kinds in grants(vehicle).items():
+    if relay:
+        rules.append({"id": "relay", "permission": "allow", "flows": ["egress"], "key_exprs": list(relay),
+                      "messages": list(READ)})
+    policies = [{"rules": [r["id"] for r in rules], "subjects": ["authenticated"]}]
+    for cn, kinds in by_cn.items():
         ids = []
         for kind, kexprs in kinds.items():
             if kexprs:
-                ids.append(f"{ident} {kind}")
+                ids.append(f"{cn} {kind}")
                 rules.append({"id": ids[-1], "permission": "allow", "flows": ["ingress"],
-                              "messages": _MESSAGES[kind], "key_exprs": kexprs})
+                              "messages": MESSAGES[kind], "key_exprs": list(kexprs)})
         if ids:
-            policies.append({"rules": ids, "subjects": [ident]})
-    subjects = [{"id": "authenticated", "cert_common_names": list(IDENTITIES)}]
-    subjects += [{"id": i, "cert_common_names": [i]} for i in IDENTITIES]
+            policies.append({"rules": ids, "subjects": [cn]})
+    subjects = [{"id": "authenticated", "cert_common_names": list(by_cn)}]
+    subjects += [{"id": cn, "cert_common_names": [cn]} for cn in by_cn]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
+
+
+def acl(vehicle: str, cns: dict[str, str] | None = None) -> dict:
+    """The `access_control` section a vehicle's nodes carry: default deny, each role's grants allowed
+    from its certificate's CN (`cns`: role -> CN; default: the role's own name, as make_certs.sh names them)."""
+    p = f"phtrack/{vehicle}"
+    cns = cns or {role: role for role in IDENTITIES}
+    by_role = grants(vehicle)
+    return access_control({cns[role]: by_role[role] for role in IDENTITIES if role in cns}, [f"{p}/**"], [f"{p}/**"])
 
 
 def endpoint(port: int, host: str = "localhost") -> str:
