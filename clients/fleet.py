@@ -4,7 +4,8 @@ A vehicle is alive while its controller's liveliness token is (phtrack/<v>/alive
 through routers that is what a shore station sees come and go. For each one the command
 listens to phtrack/*/status for up to `--listen-s` and prints the newest: its mode, eta
 and how old it was when read (from its envelope stamp: across hosts that includes the
-clock offset between them).
+clock offset between them). `--watch` does it again every `--interval` seconds (`--count`
+frames): a shore operator's view of every vehicle at once.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from service.transport import ALL_ENDPOINTS, open_session
 
 
 def survey(session, timeout: float, listen_s: float) -> list[dict]:
-    """[{vehicle, mode, reason, eta, age_s}] for every controller alive, newest status each (None if none came)."""
+    """[{vehicle, mode, reason, eta, error_m, age_s}] for every controller alive, newest status each (None if none came)."""
     from clients.setpoint import alive_vehicles
 
     newest: dict[str, dict] = {}
@@ -60,6 +61,7 @@ def survey(session, timeout: float, listen_s: float) -> list[dict]:
             st = newest.get(n)
             rows.append({"vehicle": n, "mode": st.get("mode") if st else None, "reason": st.get("reason") if st else None,
                          "eta": st.get("eta") if st else None,
+                         "error_m": math.hypot(*st["error"][:2]) if st and st.get("error") else None,  # horizontal, to the plan
                          "age_s": (now - st["t"]) if st and isinstance(st.get("t"), (int, float)) else None})
     return rows
 
@@ -71,7 +73,8 @@ def _row_text(r: dict) -> str:
     else:
         pos = "-"
     age = f"{r['age_s']:.2f} s" if r["age_s"] is not None else "no status"
-    return f"{r['vehicle']:<16} {r['mode'] or '-':<9} {pos:<32} {age}"
+    err = f"{r['error_m'] * 100:.1f} cm" if r.get("error_m") is not None else "-"
+    return f"{r['vehicle']:<16} {r['mode'] or '-':<9} {pos:<32} {err:<9} {age}"
 
 
 def add_parser(sub) -> None:
@@ -86,6 +89,9 @@ def add_parser(sub) -> None:
     p.add_argument("--listen-s", type=validate.arg(validate.timeout), default=1.0,
                    help="seconds to wait for each vehicle's status (default 1; status comes at a few Hz)")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    p.add_argument("--watch", action="store_true", help="list again every --interval seconds until Ctrl-C (or --count)")
+    p.add_argument("--interval", type=validate.arg(validate.interval), default=1.0, help="--watch: seconds between lists")
+    p.add_argument("--count", type=int, default=None, metavar="N", help="--watch: stop after N lists")
     p.set_defaults(func=cmd_fleet)
 
 
@@ -98,17 +104,31 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     if problem is not None:
         print(f"error: {problem}", file=sys.stderr)
         return 2
+    if args.count is not None and args.count < 1:
+        print(f"error: --count {args.count}: must be at least 1", file=sys.stderr)
+        return 2
     session = open_session(ZenohConfig(listen=(), connect=tuple(args.connect or ALL_ENDPOINTS), config_file=zc))
+    frames = 0
     try:
-        rows = survey(session, args.timeout, args.listen_s)
+        while True:
+            t0 = time.monotonic()
+            rows = survey(session, args.timeout, args.listen_s)
+            _print(rows, args.json, clear=args.watch and not args.json and sys.stdout.isatty())
+            frames += 1
+            if not args.watch or (args.count is not None and frames >= args.count):
+                break
+            time.sleep(max(0.0, args.interval - (time.monotonic() - t0)))
+    except KeyboardInterrupt:
+        pass
     finally:
         session.close()
-    if args.json:
-        print(json.dumps({"vehicles": rows}))
-    else:
-        print(f"{'vehicle':<16} {'mode':<9} {'position (N, E[, D], psi)':<32} status age")
-        for r in rows:
-            print(_row_text(r))
-        if not rows:
-            print("(no controller alive)")
     return 0
+
+
+def _print(rows: list[dict], as_json: bool, clear: bool) -> None:
+    if as_json:
+        print(json.dumps({"t": time.time(), "vehicles": rows}), flush=True)
+        return
+    lines = [f"{'vehicle':<16} {'mode':<9} {'position (N, E[, D], psi)':<32} {'error':<9} status age"]
+    lines += [_row_text(r) for r in rows] or ["(no controller alive)"]
+    print(("\x1b[2J\x1b[H" if clear else "") + "\n".join(lines) + ("\n" if clear else ""), flush=True)

@@ -9,8 +9,9 @@ The router listens on `--listen` and keeps trying `--connect` (another router, o
 vehicle's peers) until they answer; `--config FILE.json5` replaces both with a whole Zenoh
 configuration (TLS, access control; `phtrack fleet-config` writes them), whose mode must be
 "router". `--presence VEHICLE` (repeatable) declares the liveliness token
-phtrack/<VEHICLE>/alive/shore while it runs: the shore router tells each vehicle its shore is
-there. It runs until SIGINT or SIGTERM and prints one line when it is up.
+phtrack/<VEHICLE>/alive/shore while it runs and puts a heartbeat on phtrack/<VEHICLE>/shore
+every HEARTBEAT_S: the shore router tells each vehicle its shore is there (the heartbeat
+because a cut link is data that stops at once, while Zenoh's session can outlive it). It runs until SIGINT or SIGTERM and prints one line when it is up.
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ from service import bus, validate
 from service.config import ZenohConfig
 from service.fleet_config import RETRY
 from service.transport import TransportError, zenoh_config, zenoh_error_text
+
+
+HEARTBEAT_S = 0.2  # --presence: the heartbeat's period (the daemons' [operator] shore_timeout_s is 1 s)
 
 
 def router_config(listen: tuple[str, ...], connect: tuple[str, ...], lease_ms: int) -> zenoh.Config:
@@ -109,15 +113,22 @@ def cmd_router(args) -> int:
         return 2
     try:
         tokens = [session.liveliness().declare_token(k) for k in presence]
+        beats = [session.declare_publisher(bus.Keys(v).shore) for v in args.presence]
+        src, seq = f"router-{session.info.zid()}"[:40], 0
         print(f"router {session.info.zid()} listening on {', '.join(_endpoints(cfg, 'listen'))}; "
               f"connecting to {', '.join(_endpoints(cfg, 'connect')) or 'nothing'}"
               + (f"; presence {', '.join(presence)}" if presence else ""), flush=True)
-        last = None
-        while not stop.wait(1.0):
-            routers = sorted(str(z) for z in session.info.routers_zid())
-            if routers != last:
-                print(f"{time.strftime('%H:%M:%S')} routers linked: {len(routers)} {' '.join(routers)}", flush=True)
-                last = routers
+        last, t_check = None, 0.0
+        while not stop.wait(HEARTBEAT_S if beats else 1.0):
+            seq += 1
+            for pub in beats:
+                pub.put(bus.pack(bus.envelope(src, seq, time.time())))
+            if time.monotonic() - t_check >= 1.0:
+                t_check = time.monotonic()
+                routers = sorted(str(z) for z in session.info.routers_zid())
+                if routers != last:
+                    print(f"{time.strftime('%H:%M:%S')} routers linked: {len(routers)} {' '.join(routers)}", flush=True)
+                    last = routers
         for t in tokens:
             t.undeclare()
     finally:

@@ -113,6 +113,10 @@ class Keys:
     def sim_control(self) -> str:  # queryable of a lockstep plant: run to a time, pause
         return f"{self.prefix}/sim/control"
 
+    @property
+    def shore(self) -> str:  # the shore router's heartbeat to this vehicle (phtrack router --presence), every 0.2 s
+        return f"{self.prefix}/shore"
+
     def alive(self, node: str) -> str:  # liveliness token of a node (controller, sim, bridge, ...)
         return f"{self.prefix}/alive/{node}"
 

@@ -332,8 +332,9 @@ class WatchdogConfig:
 class OperatorConfig:
     """[operator]: what the vehicle does without its operator (the shore's presence token, docs/fleet.md)."""
 
-    timeout_s: float  # without phtrack/<name>/alive/shore this long -> on_loss; 0: not watched
+    timeout_s: float  # without the shore this long -> on_loss; 0: not watched
     on_loss: str  # "continue" (keep the goal or path) | "hold" (station-keep where it is) | "surface" (4-DOF: depth 0 here)
+    shore_timeout_s: float  # no heartbeat (phtrack/<name>/shore) this long, or its liveliness token gone: the shore is gone
 
 
 OPERATOR_ON_LOSS = ("continue", "hold", "surface")
@@ -589,8 +590,9 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     if not vehicle.thrusters:
         raise ConfigError(f"{vehicle_file}: thrusters: the daemon needs at least three [[thrusters]]")
     op = doc.sub("operator")
-    op.check_keys({"timeout_s", "on_loss"})
-    operator = OperatorConfig(timeout_s=op.number("timeout_s", 0.0, 86400.0), on_loss=choice(op, "on_loss", OPERATOR_ON_LOSS))
+    op.check_keys({"timeout_s", "on_loss", "shore_timeout_s"})
+    operator = OperatorConfig(timeout_s=op.number("timeout_s", 0.0, 86400.0), on_loss=choice(op, "on_loss", OPERATOR_ON_LOSS),
+                              shore_timeout_s=op.number("shore_timeout_s", 0.3, 60.0))
     if operator.on_loss == "surface" and "heave" not in vehicle.dof:
         raise op.error("on_loss", f"\"surface\" needs a vehicle with heave; {vehicle_file} has {', '.join(vehicle.dof)} "
                        "(use continue or hold)")

@@ -58,7 +58,7 @@ class CoreConfig:
     envelope: Envelope  # the reference handed to the law is kept within its limits
     min_nav_rate_hz: float  # the stability certificate's minimum; a slower nav stream -> FAILSAFE
     zero: Vec3 = ZERO  # n zeros, n the vehicle's DOF
-    operator: OperatorConfig = OperatorConfig(0.0, "continue")  # the daemon's is its file's; a hand-built one: not watched
+    operator: OperatorConfig = OperatorConfig(0.0, "continue", 1.0)  # the daemon's is its file's; a hand-built one: not watched
 
     @property
     def n(self) -> int:

@@ -127,7 +127,8 @@ class Controller:
         self.vehicle_gate = bus.Gate()
         # [operator]: the shore's presence (a liveliness token), set by Zenoh's thread, turned into a time by the tick
         self.watch_shore = cfg.operator.timeout_s > 0.0
-        self.shore_present = False
+        self.shore_present = False  # its liveliness token
+        self.shore_rx = -math.inf  # monotonic arrival of its last heartbeat
         self.shore_gone_t: float | None = None
         self.shore_changes = 0
         self.setpoint_refused: tuple[str, int, str] | None = None  # (src, seq, reason) of the last refused
@@ -368,7 +369,7 @@ class Controller:
                 reqs.append(self._requests.get_nowait())
             except queue.Empty:
                 break
-        if self.shore_present:
+        if self.watch_shore and self.shore_present and time.monotonic() - self.shore_rx < self.cfg.operator.shore_timeout_s:
             self.shore_gone_t = None
         elif self.shore_gone_t is None:
             self.shore_gone_t = now  # in the tick's time base (virtual in lockstep)
@@ -467,7 +468,9 @@ class Controller:
             "nav_rate_hz": self.nav_rate.rate(self.vnow if self.lockstep else now),
             "nav_rate_min_hz": self.core_cfg.min_nav_rate_hz,
             "nav_delay_certified_ms": self.cfg.controller.nav_delay_s * 1e3,  # nav_age_ms p99 above it: outside the certificate
-            "operator": ({"shore": self.shore_present, "on_loss": self.cfg.operator.on_loss, "timeout_s": self.cfg.operator.timeout_s,
+            "operator": ({"shore": self.shore_present and now - self.shore_rx < self.cfg.operator.shore_timeout_s,
+                          "token": self.shore_present, "heartbeat_age_s": now - self.shore_rx if self.shore_rx > -math.inf else None,
+                          "on_loss": self.cfg.operator.on_loss, "timeout_s": self.cfg.operator.timeout_s,
                           "lost": s.operator_lost, "changes": self.shore_changes} if self.watch_shore else None),
         }
 
@@ -507,6 +510,16 @@ class Controller:
         self.token = self.session.liveliness().declare_token(k.alive("controller"))
         if self.watch_shore:
             self.shore_sub = self.session.liveliness().declare_subscriber(k.alive("shore"), self.on_shore, history=True)
+            self.shore_hb = self.session.declare_subscriber(k.shore, self.on_shore_heartbeat)
+
+    def on_shore_heartbeat(self, sample) -> None:
+        """The shore router's heartbeat: data, so a link Zenoh has not yet found dead still shows as silence."""
+        try:
+            bus.decode_map(sample.payload.to_bytes())
+        except bus.BusError as e:
+            self._reject("shore", e.reason, str(e))
+            return
+        self.shore_rx = time.monotonic()
 
     def on_shore(self, sample) -> None:
         """The shore's presence token appeared (PUT) or went (DELETE: its router gone, or the link to it cut)."""

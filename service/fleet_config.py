@@ -271,7 +271,7 @@ def identities(fleet: Fleet) -> tuple[Identity, ...]:
     loopback and the vehicle host); on shore the router (SAN: the shore host), each operator and observer."""
     out = []
     for v in fleet.vehicles:
-        out += [Identity(v.cn(role), v.name, _san(v.host)) for role in ("controller", "plant", "router")]
+        out += [Identity(v.cn(role), v.name, _san(v.host)) for role in ("controller", "plant", "router", "recorder")]
     out.append(Identity(SHORE_ROUTER, SHORE, _san(fleet.shore.host)))
     out += [Identity(o.cn, SHORE, _san()) for o in (*fleet.operators, *fleet.observers)]
     return tuple(out)
@@ -290,7 +290,8 @@ def node_acl(v: Vehicle) -> dict:
     p = f"phtrack/{v.name}"
     g = security.grants(v.name)
     by_cn = {v.cn(role): g[role] for role in ROLES}
-    by_cn[v.cn("router")] = {**g["cli"], "token": [f"{p}/alive/{SHORE}"]}
+    by_cn[v.cn("router")] = {**g["cli"], "put": [*g["cli"]["put"], f"{p}/{SHORE}"], "token": [f"{p}/alive/{SHORE}"]}
+    by_cn[v.cn("recorder")] = {"put": [], "query": [], "serve": [], "token": []}  # the vehicle's own log: reads only
     return security.access_control(by_cn, [ALL], [f"{p}/**"])
 
 
@@ -301,7 +302,7 @@ def vehicle_router_acl(v: Vehicle) -> dict:
     p = f"phtrack/{v.name}"
     g = security.grants(v.name)
     by_cn = {v.cn(role): g[role] for role in ROLES}
-    by_cn[SHORE_ROUTER] = {**g["cli"], "token": [f"{p}/alive/{SHORE}"]}
+    by_cn[SHORE_ROUTER] = {**g["cli"], "put": [*g["cli"]["put"], f"{p}/{SHORE}"], "token": [f"{p}/alive/{SHORE}"]}
     return security.access_control(by_cn, [ALL], [f"{p}/**"], relay=[ALL])
 
 
@@ -358,7 +359,8 @@ def zenoh_config(mode: str, certs: Path, cn: str, listen: list[str], connect: li
         "mode": mode,
         "listen": {"endpoints": listen},
         "connect": {"endpoints": connect, "retry": dict(RETRY)},
-        "scouting": {"multicast": {"enabled": False}, "delay": security.OPEN_WAIT_MS},
+        # no gossip either: a node must not learn the shore router's address and link to it past its vehicle router
+        "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}, "delay": security.OPEN_WAIT_MS},
         "transport": {"link": {"protocols": ["tls"], "tls": tls, "tx": {"lease": lease_ms}}},
         "access_control": acl,
     }
@@ -375,7 +377,16 @@ def vehicle_configs(fleet: Fleet, v: Vehicle, out: Path) -> dict[str, dict]:
                                     lease, acl),
         "router.json5": zenoh_config("router", d, v.cn("router"), [endpoint(v.host, v.router_port)],
                                      [loopback(v.controller_port), loopback(v.plant_port)], lease, vehicle_router_acl(v)),
+        # the vehicle's own recorder (a black box that logs through a cut shore link): a peer of the mesh, reads only
+        "recorder.json5": zenoh_config("peer", d, v.cn("recorder"), [], [loopback(v.controller_port), loopback(v.plant_port)],
+                                       lease, recorder_acl(v)),
     }
+
+
+def recorder_acl(v: Vehicle) -> dict:
+    """The vehicle recorder's ACL: it takes what its vehicle's nodes send them (data, replies, tokens)."""
+    by_cn = {v.cn(role): vehicle_grants(v.name) for role in ROLES}
+    return security.access_control(by_cn, [ALL], [f"phtrack/{v.name}/**"])
 
 
 # what an operator's or observer's session takes from the shore router, its only link: the vehicles'
@@ -452,6 +463,7 @@ def commands(fleet: Fleet, out: Path) -> str:
                   f"phtrack controller --config {d / 'controller.toml'}",
                   f"phtrack sim --config {d / 'sim.toml'}",
                   f"phtrack router --config {d / 'router.json5'}",
+                  f"phtrack record {v.name}.mcap --vehicle {v.name} --zenoh-config {d / 'recorder.json5'}   # optional: the vehicle's own log",
                   "```", ""]
     d = out / SHORE
     presence = " ".join(f"--presence {v.name}" for v in fleet.vehicles)

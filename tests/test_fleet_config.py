@@ -158,10 +158,10 @@ def test_the_acls_grant_what_the_fleet_table_says():
     assert read["key_exprs"] == ["phtrack/**"] and "put" not in read["messages"]
     auth = next(s for s in shore["subjects"] if s["id"] == "authenticated")["cert_common_names"]
     assert set(auth) == {"rov_a-router", "rov_b-router", "op-alice", "op-bob", "obs-survey_log"}
-    # the vehicle router: the shore router gets the CLI's grants and the presence token; nodes their own
+    # the vehicle router: the shore router gets the CLI's grants, the presence token and heartbeat; nodes their own
     v = vehicle_router_acl(f.vehicle("rov_a"))
     assert _keys(v, "shore-router") == {"phtrack/rov_a/setpoint", "phtrack/rov_a/control", "phtrack/rov_a/params",
-                                        "phtrack/rov_a/sim/control", "phtrack/rov_a/alive/shore"}
+                                        "phtrack/rov_a/sim/control", "phtrack/rov_a/alive/shore", "phtrack/rov_a/shore"}
     assert "phtrack/rov_a/cmd/**" in _keys(v, "rov_a-controller") and "phtrack/rov_a/nav" in _keys(v, "rov_a-plant")
     assert next(r for r in v["rules"] if r["id"] == "send")["key_exprs"] == ["phtrack/rov_a/**"]
     # the vehicle's nodes: the router is the CLI (plus the presence token); no other vehicle's names

@@ -28,7 +28,7 @@ def dcfg():
 
 
 def _loop(dcfg, on_loss: str) -> Loop:
-    cfg = replace(make_core_config(dcfg), operator=OperatorConfig(TIMEOUT, on_loss))
+    cfg = replace(make_core_config(dcfg), operator=OperatorConfig(TIMEOUT, on_loss, 1.0))
     lp = Loop(dcfg, cfg)
     lp.step()
     lp.request("arm")
@@ -81,7 +81,7 @@ def test_a_shore_back_within_the_timeout_changes_nothing(dcfg):
 
 def test_arming_while_the_shore_is_gone_is_the_local_operator_s(dcfg):
     """Armed without a shore (an operator on the vehicle host): the policy has nothing to act on; the goal is tracked."""
-    cfg = replace(make_core_config(dcfg), operator=OperatorConfig(TIMEOUT, "hold"))
+    cfg = replace(make_core_config(dcfg), operator=OperatorConfig(TIMEOUT, "hold", 1.0))
     lp = Loop(dcfg, cfg)
     lp.shore_gone_t = 0.0
     lp.run_until(TIMEOUT + 1.0)
@@ -93,7 +93,7 @@ def test_arming_while_the_shore_is_gone_is_the_local_operator_s(dcfg):
 
 def test_surface_rises_to_the_shallowest_depth_above_where_it_is():
     dcfg = load_daemon(ROOT / "configs" / "controller.paper_4dof.toml")
-    cfg = replace(make_core_config(dcfg), operator=OperatorConfig(TIMEOUT, "surface"))
+    cfg = replace(make_core_config(dcfg), operator=OperatorConfig(TIMEOUT, "surface", 1.0))
     state, fresh, t = initial_state(cfg), Freshness(), 0.0
     eta = (3.0, -1.0, 6.0, 0.4)
     goal = Goal(Envelope("cli", 1, 0.0), (3.0, -1.0, 6.0, 0.4), None)
