@@ -58,22 +58,13 @@ def configure(base: Path, out_dir: Path, name: str, listen_port: int, connect_po
     text = re.sub(r'^vehicle = "(.*)"', lambda m: f'vehicle = "{(Path(base).parent / m.group(1)).resolve()}"', text, flags=re.M)
     text = re.sub(r'^listen = \[.*\]', f'listen = ["tcp/127.0.0.1:{listen_port}"]', text, flags=re.M)
     text = re.sub(r'^connect = \[.*\]', f'connect = [{connect}]', text, flags=re.M)
-    section, lines, used = None, [], set()
-    for line in text.splitlines():
-        m = re.match(r"^\[([\w.]+)\]", line)
-        if m:
-            section = m.group(1)
-        km = re.match(r"^(\w+)\s*=", line)
-        key = f"{section}.{km.group(1)}" if km else None
-        if key in overrides:
-            line = f"{km.group(1)} = {overrides[key]}"
-            used.add(key)
-        lines.append(line)
-    missing = set(overrides) - used
+    from service.config import set_keys  # here: this module stays light for the processes that only launch
+
+    text, missing = set_keys(text, overrides)
     if missing:
         raise KeyError(f"no such keys in {base}: {', '.join(sorted(missing))}")
     p = Path(out_dir) / f"{name}-{Path(base).stem}.toml"
-    p.write_text("\n".join(lines) + "\n")
+    p.write_text(text)
     return p
 
 

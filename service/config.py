@@ -148,6 +148,23 @@ class Section:
         return Damping(linear=linear, speed=speed)
 
 
+def set_keys(text: str, overrides: dict[str, str]) -> tuple[str, set[str]]:
+    """A TOML file's text with the lines of `overrides` ({"section.key": "toml value"}) replaced, and
+    the keys it did not have (a copy of a config for a run, or for a fleet's vehicle, keeps every comment)."""
+    section, lines, used = None, [], set()
+    for line in text.splitlines():
+        m = re.match(r"^\[([\w.]+)\]", line)
+        if m:
+            section = m.group(1)
+        km = re.match(r"^(\w+)\s*=", line)
+        key = f"{section}.{km.group(1)}" if km else None
+        if key in overrides:
+            line = f"{km.group(1)} = {overrides[key]}"
+            used.add(key)
+        lines.append(line)
+    return "\n".join(lines) + "\n", set(overrides) - used
+
+
 def read_toml(path: Path) -> dict:
     try:
         with path.open("rb") as f:

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from service import security
-from service.config import CONFIG_DIR, ConfigError, Section, read_toml
+from service.config import CONFIG_DIR, ConfigError, Section, read_toml, set_keys
 
 REPO = CONFIG_DIR.parent  # relative base-config paths of a description are taken from here
 # a node's or router's reconnect period: a link comes back within ~1 s of its far end (clients/router.py)
@@ -431,21 +431,10 @@ def derive_toml(text: str, base: Path, name: str, config_file: str, listen: int,
     text = f"# {name}: made by `phtrack fleet-config` from {base} (docs/fleet.md)\n" + text
     overrides = {"zenoh.config_file": f"{json.dumps(config_file)}  # TLS + access control of the fleet, next to this file",
                  **overrides}
-    section, lines, used = None, [], set()
-    for line in text.splitlines():
-        m = re.match(r"^\[([\w.]+)\]", line)
-        if m:
-            section = m.group(1)
-        km = re.match(r"^(\w+)\s*=", line)
-        key = f"{section}.{km.group(1)}" if km else None
-        if key in overrides:
-            line = f"{km.group(1)} = {overrides[key]}"
-            used.add(key)
-        lines.append(line)
-    missing = set(overrides) - used
+    text, missing = set_keys(text, overrides)
     if missing:
         raise ConfigError(f"{base}: no such keys to set: {', '.join(sorted(missing))}")
-    return "\n".join(lines) + "\n"
+    return text
 
 
 # ----------------------------------------------------------------------------- everything
