@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import tomllib
 from pathlib import Path
 
 from clients.launch import ROOT, Process, configure, free_port, wait_for
@@ -33,6 +34,12 @@ ARDUSUB_DEPTH = {"ALT_HOLD": {"depth_max_m": 0.01, "heading_rms_deg": 2.9, "head
                  "MANUAL": {"depth_max_m": None, "heading_rms_deg": 0.8, "heading_max_deg": 1.6}}
 FOUR_DOF = {"daemon": "configs/controller.bluerov2_4dof.toml", "sim": "configs/sim.bluerov2_4dof.toml",
             "vehicle": "configs/vehicles/bluerov2_heavy_4dof.toml"}
+# s of the 4-DOF face's clock at which its current (5 N, -3 N, 0.5 N m of yaw) comes on, instead of the shipped file's
+# 5 s. The plant's clock starts with the chain, and the chain's start-up plus arming takes 2-4 s of it: a slow start
+# (3 runs in ~21) armed after the current had turned the unheld vehicle, so the dive began off its heading. At 10 s the
+# vehicle is armed first by a wide margin, and the current still comes on during a dive from the surface (a 5 m dive
+# takes ~9 s to 5 cm, 10 m ~17 s). ArduSubChain.arm_before_the_current checks a run kept that order.
+FOUR_DOF_CURRENT_ON_S = 10.0
 
 
 class ArduSubChain:
@@ -49,9 +56,11 @@ class ArduSubChain:
         sim_base = ROOT / (FOUR_DOF["sim"] if four_dof else "configs/sim.bluerov2.toml")
         if four_dof:
             bridge_overrides = {"bridge.vehicle": f'"{ROOT / FOUR_DOF["vehicle"]}"', **(bridge_overrides or {})}
+            sim_overrides = {"disturbance.current_on_s": str(FOUR_DOF_CURRENT_ON_S), **(sim_overrides or {})}
         self.daemon_cfg = configure(daemon_base, self.tmp, name, self.ctl, (self.zp, self.bp), **(daemon_overrides or {}))
         self.sim_cfg = configure(sim_base, self.tmp, name, self.zp, (self.ctl,), **(sim_overrides or {}))
         self.bridge_cfg = configure(ROOT / "configs/bridge.toml", self.tmp, name, self.bp, (self.ctl,), **(bridge_overrides or {}))
+        self.current_on_s = float(tomllib.loads(self.sim_cfg.read_text())["disturbance"]["current_on_s"])  # the plant's clock
         self.keys = bus.Keys(name)
         self.src, self.seq = f"bench-{free_port()}", 0  # setpoints published by the measurement itself
         self.status: list[tuple[float, dict]] = []
@@ -74,6 +83,20 @@ class ArduSubChain:
         except BaseException:
             self.close()
             raise
+
+    def plant_time(self) -> float | None:
+        """The plant's clock (s since it started) in its newest status."""
+        return self.sim[-1][1]["t_sim"] if self.sim else None
+
+    def arm_before_the_current(self) -> None:
+        """`setpoint arm`, and check the face's current was not on yet (it turns an unheld vehicle)."""
+        r = self.cli("arm")
+        if r.returncode != 0:
+            raise RuntimeError(f"arm refused: {r.stdout} {r.stderr}")
+        t = wait_for(self.plant_time, 5, "the plant's status")
+        if t >= self.current_on_s:
+            raise AssertionError(f"armed at {t:.1f} s of the plant's clock, after its current came on ({self.current_on_s:g} s): "
+                                 "the chain started too slowly, and the current moved the vehicle before it was held")
 
     def _on_truth(self, sample) -> None:
         n = bus.decode_nav(sample.payload.to_bytes())
@@ -195,9 +218,7 @@ def run_depth(gotos=DEPTH_GOTOS, hold_s: float = 15.0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         chain = ArduSubChain(Path(tmp), f"bench{free_port()}", four_dof=True)
         try:
-            r = chain.cli("arm")
-            if r.returncode != 0:
-                raise RuntimeError(f"arm refused: {r.stdout} {r.stderr}")
+            chain.arm_before_the_current()
             wait_for(lambda: chain.truth, 10, "truth from the plant")
             for north, east, depth in gotos:
                 results[(north, east, depth)] = measure_goto(chain, north, east, 0.0, hold_s, depth=depth)

@@ -1,7 +1,7 @@
 """The controller on the ArduSub chain, all real processes: daemon -> bridge -> MAVLink -> the
 plant's ArduSub face (quadratic thrust, dead zone, 35 ms nav delay) -> bridge -> daemon.
 
-A 10 m goto tracks without chatter; the controller follows what happens to the vehicle
+A 5 m goto (at the reference's top speed for most of it) tracks without chatter; the controller follows what happens to the vehicle
 behind its back (another GCS puts it in GUIDED, disarms it, or drives its sticks): it
 leaves ACTIVE with the reason, winds nothing up, and comes back without a lurch.
 Measured from the plant's ground truth (`truth`), not from the nav the loop sees.
@@ -35,7 +35,7 @@ def status_after(chain, t0, pred, timeout, what):
     return wait_for(lambda: next(((t, s) for t, s in list(chain.status) if t >= t0 and pred(s)), None), timeout, what)
 
 
-def test_a_ten_metre_goto_tracks_without_chatter(chain):
+def test_a_goto_tracks_without_chatter(chain):
     t_arm = time.monotonic()
     assert chain.cli("arm").returncode == 0
     wait_for(lambda: chain.truth and chain.status[-1][0] > time.monotonic() - 0.1 and chain.status[-1][0] > t_arm + 3.0, 10,
@@ -43,9 +43,11 @@ def test_a_ten_metre_goto_tracks_without_chatter(chain):
     held = [s for t, s in chain.status if t >= t_arm and s["mode"] == "HOLD"]
     assert held and not any(any(s["saturated"]) for s in held), "a saturating burst after arming"
     assert max(max(abs(x) for x in s["tau"]) for s in held) < 10.0
-    m = measure_goto(chain, 10.0, 0.0, 0.0, hold_s=5.0)
-    print(f"\n10 m goto on the face: {m}")
-    assert m["t_5cm_s"] is not None and m["t_5cm_s"] < 30.0
+    # 5 m, most of it at the top speed (v_max 0.641 m/s), where chatter showed; `phtrack bench ardusub` flies 10 m
+    m = measure_goto(chain, 5.0, 0.0, 0.0, hold_s=5.0)
+    print(f"\n5 m goto on the face: {m}")
+    assert m["t_5cm_s"] is not None and m["t_5cm_s"] < 20.0
+    assert m["peak_speed_m_s"] > 0.55, m
     assert m["cross_track_max_m"] < 0.05 and m["overshoot_m"] < 0.05
     # no chatter: at most one status sample in 50 saturated after the first second, and then barely (a
     # single sample near top speed in some runs: the loop acts on 35 ms old nav), against 41 % of them
@@ -65,7 +67,7 @@ def test_a_guided_interlude_winds_nothing_up_and_the_return_holds_without_a_lurc
         _, s = status_after(chain, t0, lambda s: s["mode"] == "FAILSAFE", 5, "the controller out of ACTIVE")
         assert "GUIDED" in s["reason"], s["reason"]
         z3 = s["z3"]
-        wait_for(lambda: chain.status[-1][0] > t0 + 8.0, 20, "8 s in GUIDED")
+        wait_for(lambda: chain.status[-1][0] > t0 + 4.0, 20, "4 s in GUIDED")  # z3 compared exactly: any wind-up shows
         assert chain.status[-1][1]["z3"] == z3 and chain.status[-1][1]["mode"] == "FAILSAFE"
         r = chain.cli("goto", "2", "0", "0")
         assert r.returncode == 1 and "GUIDED" in r.stdout, r.stdout + r.stderr

@@ -11,8 +11,8 @@ import pytest
 from conftest import PHTRACK, ROOT, SHARED_VECTORS
 
 
-def phtrack(*args, timeout=120):
-    return subprocess.run([*PHTRACK, *args], capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+def phtrack(*args, timeout=120, cwd=ROOT):
+    return subprocess.run([*PHTRACK, *args], capture_output=True, text=True, cwd=cwd, timeout=timeout)
 
 
 def test_law_check_passes_on_the_shared_vectors():
@@ -63,8 +63,10 @@ def test_law_check_malformed_file(tmp_path, content, fragment):
 
 
 def test_paper_case_study_writes_figures_table_and_summary(tmp_path):
-    out = tmp_path / "paper"
-    r = phtrack("paper", "--out", str(out))
+    # `phtrack paper` as README gives it (its inline commands' test leaves it to this one): into out/paper of the
+    # current directory
+    out = tmp_path / "out" / "paper"
+    r = phtrack("paper", cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     for dof in ("surge", "sway", "yaw"):
         assert dof in r.stdout

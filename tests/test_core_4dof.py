@@ -76,11 +76,13 @@ def test_a_buoyant_vehicle_dives_to_depth_and_holds_it(dcfg, cfg):
     """0.5 -> 5 m while moving 2 m north; after the transient the depth error is under 2 cm and
     the integral action carries the 20 N buoyancy (no steady-state error)."""
     assert dcfg.vehicle.net_buoyancy_n < 0.0  # buoyant
-    log = _dive(dcfg, cfg, (2.0, 0.0, 5.0, 0.0), 60.0, (0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0))
+    # 40 s: the reference is within 1 cm of the goal after 26.7 s; over 35-40 s the depth error is 0.31 mm, 1.7 mm under
+    # the bound below (the run is deterministic), and it falls about tenfold every 5 s
+    log = _dive(dcfg, cfg, (2.0, 0.0, 5.0, 0.0), 40.0, (0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0))
     assert all(m == modes.ACTIVE for _, m, *_ in log[2:])
     depth = np.array([eta[2] for _, _, eta, _, _ in log])
     assert depth.max() < 5.0 + 0.02  # no overshoot worth the name
-    late = [(eta, tau) for t, _, eta, tau, _ in log if t >= 50.0]
+    late = [(eta, tau) for t, _, eta, tau, _ in log if t >= 35.0]
     assert max(abs(eta[2] - 5.0) for eta, _ in late) < 0.002
     assert max(math.hypot(eta[0] - 2.0, eta[1]) for eta, _ in late) < 0.002
     # the heave force that holds it is the buoyancy, pushing down

@@ -73,16 +73,14 @@ def test_tracks_a_goal_at_its_mean_tick_and_command_rate(system):
     b.goal((1.0, -0.5, 0.3))
     # converges: position error below 1 cm and heading error below 0.01 rad
     converge(b, plant, 1.0, -0.5, 0.3)
-    # ticks at its rate: 1 kHz within 5 % over a 2 s window, by the daemon's own counter
-    s0 = b.last_status()
+    # ticks at its rate: 1 kHz within 5 % over a 2 s window, by the daemon's own counter; and the commands arrive at
+    # that rate too over the same 2 s here (within 10 %, transport included)
+    s0, n0, t0 = b.last_status(), len(b.wrench), time.monotonic()
     time.sleep(2.0)
-    s1 = b.last_status()
+    s1, n1, t1 = b.last_status(), len(b.wrench), time.monotonic()
     rate = (s1["ticks"] - s0["ticks"]) / (s1["uptime_s"] - s0["uptime_s"])
     assert abs(rate - 1000.0) < 50.0, rate
-    # and the commands arrive at that rate too (within 10 %, transport included)
-    n0 = len(b.wrench)
-    time.sleep(1.0)
-    assert 900 <= len(b.wrench) - n0 <= 1100
+    assert 900 <= (n1 - n0) / (t1 - t0) <= 1100, (n1 - n0) / (t1 - t0)
     assert all(math.isfinite(x) for w in b.wrench[-500:] for x in w.tau)
     assert all(-1.0 <= u <= 1.0 for t in b.thrusters[-500:] for u in t.u)
 

@@ -23,16 +23,19 @@ from service import bus
 from conftest import ROOT
 
 
+PAPER_T_END = 100.0  # s: the paper's manoeuvre is over at 90 s (yaw blend 80-90 s); CI's `phtrack demo` runs all 120 s
+
+
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    """The paper's demo here and, at the same time, `phtrack demo --scenario realistic` as a user
+    """The paper's demo here (to 100 s) and, at the same time, `phtrack demo --scenario realistic` as a user
     runs it (lockstep owes nothing to timing: the two share the machine, in little more wall time
     than the longer one alone)."""
     out, real = tmp_path_factory.mktemp("demo"), tmp_path_factory.mktemp("realistic")
     p = subprocess.Popen([sys.executable, "-m", "clients.cli", "demo", "--scenario", "realistic", "--out", str(real)],
                          cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
-        summary = run_demo(out, 500.0, 120.0, quiet=True)
+        summary = run_demo(out, 500.0, PAPER_T_END, quiet=True)
         text, _ = p.communicate(timeout=300)
     finally:
         if p.poll() is None:
@@ -94,24 +97,22 @@ def _trajectory(log):
     return [(n.eta, n.nu) for n in (bus.decode_nav(p) for _, k, p in samples if k == key)]
 
 
-def test_lockstep_runs_are_bit_identical(tmp_path):
-    # the two runs at once, each as `phtrack demo`: lockstep owes nothing to timing, so two runs
-    # sharing the machine must agree to the bit (and take less wall time than one after the other)
-    # the realistic scenario: nav noise, latency and wave forces come from the plant's seeded generator
-    runs = [subprocess.Popen([sys.executable, "-m", "clients.cli", "demo", "--scenario", "realistic", "--out", str(tmp_path / d),
-                              "--t-end", "20"], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            for d in ("a", "b")]
-    for r in runs:
-        out, _ = r.communicate(timeout=120)
-        assert r.returncode == 0, out
-    a, b = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("a", "b"))
-    ta, tb = _trajectory(tmp_path / "a" / "demo.mcap"), _trajectory(tmp_path / "b" / "demo.mcap")
-    assert len(ta) == len(tb) == int(20.0 * 50) + 1
-    assert ta == tb  # every nav sample, to the last bit
-    ra, _ = run_from_log(tmp_path / "a" / "demo.mcap")
+def test_lockstep_runs_are_bit_identical(demos, tmp_path):
+    # lockstep owes nothing to timing: a second run, here alone, of what the fixture's realistic run did beside the
+    # paper's demo (another load, other timing) must agree with it to the bit, over the 20 s it runs (the rest of a
+    # run cannot change its start). The realistic scenario: nav noise, latency and wave forces come from the plant's
+    # seeded generator
+    real, code, text = demos[1]
+    assert code == 0, text
+    r = subprocess.run([sys.executable, "-m", "clients.cli", "demo", "--scenario", "realistic", "--out", str(tmp_path / "b"),
+                        "--t-end", "20"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    ta, tb = _trajectory(real / "demo.mcap"), _trajectory(tmp_path / "b" / "demo.mcap")
+    assert len(tb) == int(20.0 * 50) + 1 and len(ta) == int(120.0 * 50) + 1
+    assert ta[:len(tb)] == tb  # every nav sample, to the last bit
+    ra, _ = run_from_log(real / "demo.mcap")
     rb, _ = run_from_log(tmp_path / "b" / "demo.mcap")
-    assert (ra.data == rb.data).all()  # and every command and reference
-    assert a["dof"] == b["dof"]
+    assert len(rb.data) > 0.99 * 20.0 * 50 and (ra.data[:len(rb.data)] == rb.data).all()  # and every command and reference
 
 
 def test_demo_interrupted_leaves_no_children(tmp_path):

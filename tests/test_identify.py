@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+from pathlib import Path
 
 import pytest
 
@@ -71,35 +73,64 @@ def _face4(tmp_path):
     return plant, mp
 
 
-@pytest.fixture(scope="module")
-def identified(tmp_path_factory):
-    """Three vehicles (faces) identified at once: +-100 us and +-200 us steps of the 3-DOF Heavy, and
-    +-150 us of the 4-DOF one (heave). The same figures as one after the other (each sample is
-    labelled with the input its own vehicle reported, and the plant keeps to real time through a
-    stall), in a third of the time. {name: (exit code, output, vehicle file)}."""
-    tmp = tmp_path_factory.mktemp("identify")
-    jobs = {"100": ("--step-pwm", "100"), "200": ("--step-pwm", "200"),
+class Identified:
+    """Three vehicles (faces) identified at once: +-100 us and +-200 us steps of the 3-DOF Heavy, and +-150 us of the
+    4-DOF one (heave). The same figures as one after the other (each sample is labelled with the input its own vehicle
+    reported, and the plant keeps to real time through a stall), in a third of the time. Each run is waited for only
+    when a test asks for it: the 3-DOF runs end ~8 s before the 4-DOF one (4 DOFs to step), and the tests that need
+    only them, or none, run meanwhile. identified[name] -> (exit code, output, vehicle file)."""
+
+    JOBS = {"100": ("--step-pwm", "100"), "200": ("--step-pwm", "200"),
             "heave": ("--step-pwm", "150", "--vehicle", str(ROOT / "configs/vehicles/bluerov2_heavy_4dof.toml"))}
-    faces, runs = [], {}
-    try:
-        for name in jobs:
-            (tmp / name).mkdir()
-            faces.append(_face4(tmp / name) if name == "heave" else face(tmp / name))
-        for (_, port), (name, args) in zip(faces, jobs.items()):
-            out = tmp / f"identified_{name}.toml"
-            runs[name] = (out, subprocess.Popen(_identify_args(port, out, *args), cwd=ROOT, text=True,
-                                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
-        done = {}
-        for name, (out, proc) in runs.items():
+
+    def __init__(self, tmp):
+        self.faces, self.runs, self.done, self._waiters = {}, {}, {}, {}
+        try:
+            for name in self.JOBS:
+                (tmp / name).mkdir()
+                self.faces[name] = _face4(tmp / name) if name == "heave" else face(tmp / name)
+            for name, args in self.JOBS.items():
+                out = tmp / f"identified_{name}.toml"
+                self.runs[name] = (out, subprocess.Popen(_identify_args(self.faces[name][1], out, *args), cwd=ROOT, text=True,
+                                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
+                # its face stopped as soon as the run ends, not when a test asks: an idle face still steps at 1 kHz
+                self._waiters[name] = threading.Thread(target=self._wait, args=(name,), daemon=True)
+                self._waiters[name].start()
+        except BaseException:
+            self.close()
+            raise
+
+    def _wait(self, name: str) -> None:
+        out, proc = self.runs[name]
+        try:
             text, _ = proc.communicate(timeout=180)
-            done[name] = (proc.returncode, text, out)
-    finally:
-        for _, proc in runs.values():
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            text, _ = proc.communicate()
+            text += "\n(identify killed after 180 s)"
+        self.faces[name][0].stop()
+        self.done[name] = (proc.returncode, text, out)
+
+    def __getitem__(self, name: str) -> tuple[int, str, Path]:
+        self._waiters[name].join(200)
+        assert name in self.done, f"identify {name}: no result"
+        return self.done[name]
+
+    def close(self) -> None:
+        for _, proc in self.runs.values():
             if proc.poll() is None:
                 proc.kill()
-        for plant, _ in faces:
+        for t in self._waiters.values():
+            t.join(10)
+        for plant, _ in self.faces.values():
             plant.stop()
-    return done
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory):
+    ids = Identified(tmp_path_factory.mktemp("identify"))
+    yield ids
+    ids.close()
 
 
 def test_identify_agrees_at_two_step_sizes(identified):
@@ -163,20 +194,6 @@ def test_fit_dof_with_an_offset_recovers_the_net_buoyancy():
     assert fit_dof(t, u, v)["b"] == 0.0  # without the offset: none
 
 
-def test_identify_steps_heave_on_a_4_dof_vehicle(identified):
-    code, text, out = identified["heave"]
-    assert code == 0, text
-    assert "heave" in text and "net buoyancy" in text
-    v = load_vehicle(out)
-    assert v.n == 4 and len(v.thrusters) == 8
-    m, q = v.model.M[2, 2], v.model.D.speed[2, 2]
-    print(f"\nheave: m {m:.3f} (truth 32.18), d2 {q:.3f} (truth 190), d1 {v.model.D.linear[2, 2]:.3f} (truth 33), "
-          f"net buoyancy {v.net_buoyancy_n:.3f} N (truth -2)")
-    # about 2x the worst of 6 runs (README): m 3.4 %, d2 2.1 %, d1 0.95 N s/m, net buoyancy 0.11 N
-    assert abs(m - 32.18) / 32.18 < 0.07 and abs(q - 190.0) / 190.0 < 0.05 and abs(v.model.D.linear[2, 2] - 33.0) < 2.0
-    assert abs(v.net_buoyancy_n + 2.0) < 0.2
-
-
 def test_samples_out_of_time_order_are_dropped_before_the_fit():
     # a repeated or reordered LOCAL_POSITION_NED has no derivative (np.gradient divides by dt = 0; the fit
     # then failed with "SVD did not converge" after a stall)
@@ -211,3 +228,17 @@ def test_identify_tune_fly_reaches_a_ten_metre_goal_within_5_cm(identified, tmp_
     print(f"identify -> tune -> fly, 10 m goto on the face: {m}")
     assert m["t_5cm_s"] is not None and m["overshoot_m"] < 0.05 and m["cross_track_max_m"] < 0.05, m
     assert m["hold_rms_m"] is None or m["hold_rms_m"] < 0.05, m
+
+
+def test_identify_steps_heave_on_a_4_dof_vehicle(identified):
+    code, text, out = identified["heave"]
+    assert code == 0, text
+    assert "heave" in text and "net buoyancy" in text
+    v = load_vehicle(out)
+    assert v.n == 4 and len(v.thrusters) == 8
+    m, q = v.model.M[2, 2], v.model.D.speed[2, 2]
+    print(f"\nheave: m {m:.3f} (truth 32.18), d2 {q:.3f} (truth 190), d1 {v.model.D.linear[2, 2]:.3f} (truth 33), "
+          f"net buoyancy {v.net_buoyancy_n:.3f} N (truth -2)")
+    # about 2x the worst of 6 runs (README): m 3.4 %, d2 2.1 %, d1 0.95 N s/m, net buoyancy 0.11 N
+    assert abs(m - 32.18) / 32.18 < 0.07 and abs(q - 190.0) / 190.0 < 0.05 and abs(v.model.D.linear[2, 2] - 33.0) < 2.0
+    assert abs(v.net_buoyancy_n + 2.0) < 0.2

@@ -122,8 +122,10 @@ def test_bridge_killed_overrides_expire(chain):
 
 def test_daemon_killed_bridge_goes_neutral(chain):
     assert chain.cli("arm").returncode == 0
-    assert chain.cli("goto", "0.5", "0", "0", "--wait", "--wait-timeout", "60").returncode == 0
-    wait_for(lambda: chain.sim and max(abs(x) for x in chain.sim[-1][1]["tau"]) > 0.5, 10, "thrust at the plant")
+    assert chain.cli("goto", "0.5", "0", "0").returncode == 0  # killed under way, the thrusters out of their dead zone
+    t_goto = time.monotonic()
+    wait_for(lambda: chain.sim and chain.sim[-1][0] > t_goto and max(abs(x) for x in chain.sim[-1][1]["tau"]) > 0.5, 10,
+             "thrust at the plant")
     t_kill = time.monotonic()
     chain.daemon.proc.kill()
     # stale phtrack commands (0.3 s) -> neutral sticks at once, well before ArduSub's own 3 s expiry

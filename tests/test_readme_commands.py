@@ -31,7 +31,7 @@ How a block is run (one block = one scenario; the README's lines of a block are 
 
 Commands in the prose and tables (inline code spans, `phtrack ...`, joined across line wraps)
 are run too when they are complete commands: no `[`, `]`, `|` or `...` and no placeholder (a word
-in capitals: OUT, DIR, URL, N). They run one after another in one copy, as `.venv/bin/phtrack ...`
+in capitals: OUT, DIR, URL, N). They run two at a time, the longest first, in one copy, as `.venv/bin/phtrack ...`
 (the quick start installs it there), and must exit 0 or their code in EXPECTED_EXIT. Spans of a
 command that needs the processes of a block (setpoint, controller, sim, bridge, record, plot,
 identify, fuzz, view, replay) are the blocks' business and are not run alone.
@@ -75,6 +75,7 @@ SKIP: dict[str, str] = {}
 SKIP_INLINE: dict[str, str] = {
     "phtrack demo": "CI runs it (the quick start's `phtrack demo --out out/demo`)",
     "phtrack demo --scenario realistic": "tests/test_demo.py runs it as written (beside the paper's demo, 35 s)",
+    "phtrack paper": "tests/test_cli.py runs it as written (in an empty directory) and checks what it writes (10 s)",
     "phtrack bench ardusub": "about three minutes (README); the gotos it measures are run by the ArduSub block here",
     "phtrack bench daemon": "30 s at each of three rates, and README gives no shorter form to check it with",
     "phtrack bench daemon --load 2 --seconds 20": "realtime on and off, 20 s each after start-up (over a minute); "
@@ -84,6 +85,7 @@ SKIP_INLINE: dict[str, str] = {
 EXPECTED_EXIT = {"phtrack paper --rate 300": 1}  # README: "diverges" (exit 1: the check failed)
 NEEDS_A_BLOCK = ("setpoint", "controller", "sim", "bridge", "record", "plot", "identify", "fuzz", "view", "replay")
 INLINE_TIMEOUT_S = 60.0
+LONGEST_FIRST = ("bench", "paper")  # the inline commands' verbs that take longest, in that order
 TIMEOUT_S = 90.0  # one foreground line (the gotos with --wait take 5-30 s in real time)
 READY_S = 30.0  # a background process up and listening
 WATCH_FRAME = re.compile(r"^mode [A-Z]+ \(", re.M)
@@ -430,8 +432,10 @@ def test_readme_inline_commands_run_as_written(tmp_path):
                            text=True, timeout=INLINE_TIMEOUT_S)
         return cmd, r, time.monotonic() - t0
 
-    # two at a time (one per core): these are in-process computations with no ports, and none writes where another reads
-    todo = [c for c in INLINE if c not in SKIP_INLINE and words(c)[1] not in NEEDS_A_BLOCK]
+    # two at a time (one per core): these are in-process computations with no ports, and none writes where another reads;
+    # the long ones first (bench core ~15 s, paper ~10 s, the rest 0.5-3 s), so that the short ones fill in beside them
+    todo = sorted((c for c in INLINE if c not in SKIP_INLINE and words(c)[1] not in NEEDS_A_BLOCK),
+                  key=lambda c: LONGEST_FIRST.index(words(c)[1]) if words(c)[1] in LONGEST_FIRST else len(LONGEST_FIRST))
     with ThreadPoolExecutor(2) as pool:
         results = list(pool.map(run, todo))
     ran = []

@@ -58,7 +58,7 @@ def test_plant_driven_by_thruster_commands(system):
 
 def test_plant_killed_failsafe_then_restart_recovers(system):
     assert system.cli("arm").returncode == 0
-    assert system.cli("goto", "1", "0", "0", "--wait").returncode == 0
+    assert system.cli("goto", "1", "0", "0").returncode == 0  # killed while tracking: ACTIVE, under way
     t_kill = time.monotonic()
     system.plant.proc.kill()
     t_fs, s = system.obs.mode_after("FAILSAFE", t_kill, 5.0)
@@ -73,8 +73,7 @@ def test_plant_killed_failsafe_then_restart_recovers(system):
 
 
 def test_daemon_killed_plant_thrust_decays_to_zero(system):
-    assert system.cli("arm").returncode == 0
-    assert system.cli("goto", "1", "0", "0", "--wait").returncode == 0
+    assert system.cli("arm").returncode == 0  # holding, against the current that is on from the start
     wait_for(lambda: system.obs.sim and max(abs(x) for x in system.obs.sim[-1][1]["tau"]) > 5.0, 5.0, "thrust against the current")
     before = max(abs(x) for x in system.obs.sim[-1][1]["tau"])
     t_kill = time.monotonic()
@@ -92,7 +91,7 @@ def test_daemon_killed_plant_thrust_decays_to_zero(system):
 
 def test_daemon_paused_and_resumed(system):
     assert system.cli("arm").returncode == 0
-    assert system.cli("goto", "1", "0", "0", "--wait").returncode == 0
+    assert system.cli("goto", "1", "0", "0").returncode == 0  # frozen while tracking: ACTIVE, under way
     system.daemon.proc.send_signal(signal.SIGSTOP)
     t_stop = time.monotonic()
     try:
