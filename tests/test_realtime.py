@@ -80,14 +80,14 @@ def test_policy_other_takes_priority_0_only(tmp_path):
 
 @pytest.mark.parametrize("base", ["controller.toml", "sim.toml", "bridge.toml"])
 def test_the_section_is_required_and_closed(tmp_path, base):
-    text = (ROOT / "configs" / base).read_text()
-    head, _, tail = text.partition("[realtime]")
     loader = {"controller.toml": load_daemon, "sim.toml": load_sim, "bridge.toml": load_bridge}[base]
     copy = configure(ROOT / "configs" / base, tmp_path, "rt", 7447, (7448,))
-    copy.write_text(copy.read_text().partition("[realtime]")[0])
+    head, _, rest = copy.read_text().partition("[realtime]")
+    section, nxt, after = rest.partition("\n[")  # the [realtime] section alone (a section may follow it)
+    copy.write_text(head + (nxt.lstrip("\n") + after if nxt else ""))
     with pytest.raises(ConfigError, match=re.escape(f"{copy}: realtime: missing: add a [realtime] section")):
         loader(copy)
-    copy.write_text(copy.read_text() + "[realtime]" + tail + "nice = -5\n")
+    copy.write_text(copy.read_text() + "\n[realtime]" + section + "\nnice = -5\n")
     with pytest.raises(ConfigError, match=re.escape("[realtime] nice: unknown key (allowed: cpus, lock_memory, "
                                                     "policy, priority, required)")):
         loader(copy)
