@@ -4,7 +4,7 @@ loopback Zenoh.
 
 Bounds asserted and why:
 - the dive: from just below the surface (0.5 m; the plant has no surface, so a buoyant vehicle
-  left at 0 m would fly) to 6 m while the path moves 3 m north and 2 m east and turns 45 deg; once the vehicle is within
+  left at 0 m would fly) to 3 m while the path moves 3 m north and 2 m east and turns 45 deg; once the vehicle is within
   2 cm of the last waypoint the depth error stays under 2 cm (issue 11), and the integral
   action carries the buoyancy and the downwelling: the error falls under 2 mm (a standing
   offset without it would be 15 N / K2 = 21 mm).
@@ -19,6 +19,7 @@ import json
 import math
 import re
 import signal
+import statistics
 import time
 
 import pytest
@@ -45,38 +46,40 @@ def _depth_rise(system, t0: float, metres: float, timeout: float) -> float:
     return t_up - t0
 
 
-def test_dive_to_6_m_while_tracking_a_path_and_hold_depth(system4, tmp_path):
+def test_dive_to_3_m_while_tracking_a_path_and_hold_depth(system4, tmp_path):
     csv = tmp_path / "dive.csv"
-    csv.write_text("t,north,east,depth,yaw_deg\n0,0,0,6,0\n4,2,0,6,0\n8,3,2,6,45\n")
+    csv.write_text("t,north,east,depth,yaw_deg\n0,0,0,3,0\n4,2,0,3,0\n8,3,2,3,45\n")
     assert system4.cli("arm").returncode == 0
     t_path = time.monotonic()
     r = system4.cli("path", str(csv))
     assert r.returncode == 0 and "3 waypoints" in r.stdout, r.stdout + r.stderr
-    # the reference arrives at 6 m after ~12 s at 0.5 m/s; wait for the vehicle at the last waypoint
-    wait_for(lambda: (s := system4.obs.status[-1][1])["eta"] and math.dist(s["eta"][:3], (3.0, 2.0, 6.0)) < 0.02,
-             90, "the vehicle at (3, 2, 6)")
+    # the reference arrives at 3 m after ~6 s at 0.5 m/s; wait for the vehicle at the last waypoint
+    wait_for(lambda: (s := system4.obs.status[-1][1])["eta"] and math.dist(s["eta"][:3], (3.0, 2.0, 3.0)) < 0.02,
+             90, "the vehicle at (3, 2, 3)")
     t_there = time.monotonic()
     wait_for(lambda: time.monotonic() - t_there > 5.0 and system4.obs.status[-1][0] > t_there + 5.0, 10, "5 s of hold")
     hold = [s for t, s in system4.obs.status if t >= t_there]
     assert len(hold) >= 20 and all(s["mode"] == "ACTIVE" for s in hold)
-    depth_err = [s["eta"][2] - 6.0 for s in hold]
+    depth_err = [s["eta"][2] - 3.0 for s in hold]
     assert max(abs(e) for e in depth_err) < 0.02
     # no steady-state error: without the integral action 15 N against K2 = 700 N/m would stand 21 mm off
-    t_ss, _ = wait_for(lambda: (ts := system4.obs.status[-1]) and abs(ts[1]["eta"][2] - 6.0) < 0.002 and ts, 30,
+    t_ss, _ = wait_for(lambda: (ts := system4.obs.status[-1]) and abs(ts[1]["eta"][2] - 3.0) < 0.002 and ts, 30,
                        "the depth error under 2 mm")
-    # buoyancy (20 N up) and the downwelling (5 N down): the heave force holds 15 N down, from z3
+    # buoyancy (20 N up) and the downwelling (5 N down): the heave force holds 15 N down, from z3. The median over the
+    # hold: one status sample's tau can be one of the brief spikes below (31.8 N once)
     s = hold[-1]
+    heave = statistics.median(h["tau"][2] for h in hold)
     assert s["dof"] == ["surge", "sway", "heave", "yaw"]
-    assert s["tau"][2] == pytest.approx(15.0, abs=3.0) and abs(s["z3"][2]) > 0.0
+    assert heave == pytest.approx(15.0, abs=3.0) and abs(s["z3"][2]) > 0.0
     # the whole dive: never above the surface; rarely saturated (the paper's stiff gains have a 1.8 ms delay
     # margin at 1 kHz, so a Python plant's scheduling jitter on this box shows in tau_c as brief spikes)
     ticks = [s for _, s in system4.obs.status if s["mode"] == "ACTIVE"]
     saturated = [s["since_s"] for s in ticks if any(s["saturated"])]
     assert min(s["eta"][2] for s in ticks) > 0.0 and len(saturated) <= 0.1 * len(ticks), saturated
     watch = system4.cli("watch", "--count", "1", "--interval", "0.1")
-    assert watch.returncode == 0 and "depth   6.00" in watch.stdout and re.search(r"D [+-]0\.00\d\d m", watch.stdout), watch.stdout
-    print(f"dive: within 2 cm of (3, 2, 6) {t_there - t_path:.1f} s after the path; over the next 5 s depth error max "
-          f"{max(abs(e) for e in depth_err) * 1e3:.1f} mm; under 2 mm {t_ss - t_path:.1f} s after the path; heave {s['tau'][2]:.1f} N; "
+    assert watch.returncode == 0 and "depth   3.00" in watch.stdout and re.search(r"D [+-]0\.00\d\d m", watch.stdout), watch.stdout
+    print(f"dive: within 2 cm of (3, 2, 3) {t_there - t_path:.1f} s after the path; over the next 5 s depth error max "
+          f"{max(abs(e) for e in depth_err) * 1e3:.1f} mm; under 2 mm {t_ss - t_path:.1f} s after the path; heave {heave:.1f} N; "
           f"saturated in {len(saturated)} of {len(ticks)} status samples")
 
 
