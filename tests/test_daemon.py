@@ -16,10 +16,11 @@ import time
 import msgpack
 import pytest
 
+from bench import host
 from service import bus
 
 from conftest import ROOT
-from sitl import NAV_RATE_WINDOW, Bus, Daemon, ScriptedPlant, daemon_config, free_port, wait_for
+from sitl import NAV_RATE_WINDOW, Bus, Daemon, ScriptedPlant, daemon_config, free_port, rate_bounds, wait_for
 
 
 def converge(b, plant, x=None, y=None, psi=None, tol=0.01, timeout=30.0):
@@ -75,12 +76,15 @@ def test_tracks_a_goal_at_its_mean_tick_and_command_rate(system):
     converge(b, plant, 1.0, -0.5, 0.3)
     # ticks at its rate: 1 kHz within 5 % over a 2 s window, by the daemon's own counter; and the commands arrive at
     # that rate too over the same 2 s here (within 10 %, transport included)
-    s0, n0, t0 = b.last_status(), len(b.wrench), time.monotonic()
+    # (both less what the host stole from its vCPUs meanwhile: sitl.rate_bounds)
+    s0, n0, t0, cpu0 = b.last_status(), len(b.wrench), time.monotonic(), host.snapshot()
     time.sleep(2.0)
-    s1, n1, t1 = b.last_status(), len(b.wrench), time.monotonic()
+    s1, n1, t1, stolen = b.last_status(), len(b.wrench), time.monotonic(), host.max_steal(cpu0, host.snapshot())
     rate = (s1["ticks"] - s0["ticks"]) / (s1["uptime_s"] - s0["uptime_s"])
-    assert abs(rate - 1000.0) < 50.0, rate
-    assert 900 <= (n1 - n0) / (t1 - t0) <= 1100, (n1 - n0) / (t1 - t0)
+    low_hz, _ = rate_bounds(1000.0, stolen, rate_tol=0.05)
+    assert low_hz < rate < 1050.0, (rate, stolen)
+    low_cmd, _ = rate_bounds(1000.0, stolen, rate_tol=0.10)
+    assert low_cmd <= (n1 - n0) / (t1 - t0) <= 1100, ((n1 - n0) / (t1 - t0), stolen)
     assert all(math.isfinite(x) for w in b.wrench[-500:] for x in w.tau)
     assert all(-1.0 <= u <= 1.0 for t in b.thrusters[-500:] for u in t.u)
 
