@@ -202,6 +202,19 @@ SETS = {
 }
 
 
+def params_round_trips_ms(session, vehicle: str, src: str, n: int = 20) -> list[float]:
+    """n `params` get round trips (ms) from `session` to the vehicle's daemon: the operator -> vehicle command latency."""
+    q = session.declare_querier(bus.Keys(vehicle).params, timeout=2.0)
+    wait_for(lambda: q.matching_status.matching, 5, f"the querier to match {vehicle}'s params")
+    rtt = []
+    for seq in range(1, n + 1):
+        t1 = time.perf_counter()
+        got = [x for x in q.get(payload=bus.encode_params_request(bus.Envelope(src, seq, time.time()))) if x.ok]
+        rtt.append((time.perf_counter() - t1) * 1e3)
+        assert got, "no params reply"
+    return rtt
+
+
 def phtrack(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "clients.cli", *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=timeout)
@@ -291,14 +304,7 @@ def test_two_vehicles_and_a_shore_from_the_generated_configs(tmp_path, capsys):
 
         # operator -> vehicle latency through two routers with TLS and the ACLs: params get round trips
         alice = zenoh.open(zenoh.Config.from_file(cfg["op-alice"]))
-        q = alice.declare_querier(bus.Keys(a).params, timeout=2.0)
-        wait_for(lambda: q.matching_status.matching, 5, "alice's querier to match the daemon's params")
-        rtt = []
-        for seq in range(1, 21):
-            t1 = time.perf_counter()
-            got = [x for x in q.get(payload=bus.encode_params_request(bus.Envelope("test", seq, time.time()))) if x.ok]
-            rtt.append((time.perf_counter() - t1) * 1e3)
-            assert got, "no params reply"
+        rtt = params_round_trips_ms(alice, a, "test")
         print(f"\nfleet-config {gen_s:.2f} s; 2 vehicles + shore up (status with nav on shore) {up_s:.1f} s; "
               f"params round trip operator->daemon via 2 routers p50 {statistics.median(rtt):.2f} ms, max {max(rtt):.2f} ms")
     finally:

@@ -29,8 +29,6 @@ import json
 import math
 import os
 import statistics
-import subprocess
-import sys
 import threading
 import time
 import uuid
@@ -41,6 +39,7 @@ from clients.launch import Process, wait_for
 from clients.recording import read_recording
 from service import bus
 from sitl import NO_REALTIME
+from test_fleet_config import params_round_trips_ms, phtrack
 from test_netcut import _netns_permitted, ip, ns_process
 
 from conftest import ROOT, skip_unless_ci
@@ -123,11 +122,6 @@ def _description(hosts: Hosts, names: list[str]) -> str:
     text += '\n[[operators]]\nname = "bob"\nvehicles = ["*"]\n'
     text += '\n[[observers]]\nname = "log"\n'
     return text
-
-
-def phtrack(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "clients.cli", *args], cwd=ROOT, capture_output=True, text=True,
-                          timeout=timeout)
 
 
 def _p95(xs: list[float]) -> float:
@@ -221,14 +215,7 @@ def test_three_vehicles_and_a_shore_through_routers_with_one_shore_link_cut(tmp_
         # the command latency shore -> vehicle through two routers: params queries of the first vehicle
         alice_s = zenoh.open(zenoh.Config.from_file(cfg["op-alice"]))
         try:
-            q = alice_s.declare_querier(bus.Keys(a).params, timeout=2.0)
-            wait_for(lambda: q.matching_status.matching, 5, "alice's querier to match the first daemon's params")
-            rtt = []
-            for seq in range(1, 21):
-                t1 = time.perf_counter()
-                got = [x for x in q.get(payload=bus.encode_params_request(bus.Envelope("netns", seq, time.time()))) if x.ok]
-                rtt.append((time.perf_counter() - t1) * 1e3)
-                assert got, "no params reply"
+            rtt = params_round_trips_ms(alice_s, a, "netns")
         finally:
             alice_s.close()
         wait_for(lambda: any(t > t_alice + 0.3 for t, _ in status[b]), 5, "a status of the second vehicle after alice")
