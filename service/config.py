@@ -19,7 +19,7 @@ import numpy as np
 from service.envelope import Envelope
 from service.law import Gains
 from service.model import Damping, VesselModel
-from service.realtime import CPU_SETSIZE, POLICIES, RealtimeConfig
+from service.realtime import CPU_LATENCY_MAX_US, CPU_SETSIZE, POLICIES, RealtimeConfig
 
 # The shipped configuration files (the CLI's and the benches' defaults)
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -457,9 +457,9 @@ def realtime_section(path: Path, doc: Section) -> RealtimeConfig:
     """
     if "realtime" not in doc.table:
         raise doc.error("realtime", "missing: add a [realtime] section (policy, priority, lock_memory, cpus, "
-                        "required; see configs/controller.toml and docs/daemon.md)")
+                        "cpu_latency_us, required; see configs/controller.toml and docs/daemon.md)")
     r = Section(path, "realtime", doc.table["realtime"])
-    r.check_keys({"policy", "priority", "lock_memory", "cpus", "required"})
+    r.check_keys({"policy", "priority", "lock_memory", "cpus", "cpu_latency_us", "required"})
     policy = choice(r, "policy", POLICIES)
     priority = r.get("priority")
     whole = isinstance(priority, int) and not isinstance(priority, bool)
@@ -478,8 +478,12 @@ def realtime_section(path: Path, doc: Section) -> RealtimeConfig:
     if (not isinstance(cpus, list) or len(set(map(repr, cpus))) != len(cpus)
             or not all(isinstance(c, int) and not isinstance(c, bool) and 0 <= c < CPU_SETSIZE for c in cpus)):
         raise r.error("cpus", f"must be a list of distinct CPU numbers in [0, {CPU_SETSIZE - 1}] ([] = any CPU), got {cpus!r}")
+    lat = r.get("cpu_latency_us")
+    if not (isinstance(lat, int) and not isinstance(lat, bool) and (lat == -1 or 0 <= lat <= CPU_LATENCY_MAX_US)):
+        raise r.error("cpu_latency_us", f"must be -1 (leave the system's) or a whole number of us in [0, {CPU_LATENCY_MAX_US}], "
+                      f"got {lat!r}")
     return RealtimeConfig(policy=policy, priority=priority, lock_memory=flags["lock_memory"], cpus=tuple(cpus),
-                          required=flags["required"])
+                          required=flags["required"], cpu_latency_us=lat)
 
 
 _HEAVE_LIMITS = ("heave_v_max", "heave_a_max")

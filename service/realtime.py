@@ -22,6 +22,13 @@ What a process needs (sched(7), setrlimit(2), mlock(2)):
   of 247 MB (8 MiB stacks of every thread, Zenoh's and glibc's reserved arenas), and what the
   loop has touched is never paged out (no major faults); a new page costs one minor fault.
 - CPU affinity: only CPUs the process may use (its cgroup cpuset, `taskset`).
+- CPU wake-up latency (`cpu_latency_us`, >= 0): write access to /dev/cpu_dma_latency (root,
+  or a udev rule). The process holds the kernel's PM QoS request open for as long as it runs
+  (closing it, or exiting, withdraws it), as cyclictest does: no idle CPU enters an idle state
+  slower to leave than that. Measured (issue 13), on a quiet 2-vCPU KVM guest whose idle is
+  haltpoll: the 1 kHz tick's compute p50 174 -> 115-131 us, p99 297 -> 205-235 us, because a
+  halted vCPU wakes with cold caches; under a load of one busy process per core no CPU idles,
+  and it changes nothing. It costs idle power: an idle CPU polls instead of halting.
 
 Without them the thread runs at normal priority after one warning that names what is
 missing; `required = true` refuses to start instead. `missing` is a pure function of the
@@ -46,6 +53,8 @@ CAP_SYS_NICE = 23
 MCL_CURRENT, MCL_FUTURE, MCL_ONFAULT = 1, 2, 4
 PR_SET_NAME = 15
 CPU_SETSIZE = 1024  # glibc's cpu_set_t
+CPU_LATENCY_DEV = "/dev/cpu_dma_latency"  # the PM QoS CPU latency request (Documentation/power/pm_qos_interface.rst)
+CPU_LATENCY_MAX_US = 2_000_000_000  # the kernel's PM_QOS_CPU_LATENCY_DEFAULT_VALUE (2000 s): no constraint
 
 
 @dataclass(frozen=True)
@@ -55,6 +64,7 @@ class RealtimeConfig:
     lock_memory: bool  # mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT), the whole process
     cpus: tuple[int, ...]  # the real-time thread's CPU affinity; () = any
     required: bool  # refuse to start when any of it cannot be had
+    cpu_latency_us: int = -1  # PM QoS CPU wake-up latency held while the process runs, us; -1 = the system's as it is
 
     @property
     def realtime_policy(self) -> bool:
@@ -66,6 +76,8 @@ class RealtimeConfig:
             parts.append("mlockall")
         if self.cpus:
             parts.append(f"CPUs {','.join(map(str, self.cpus))}")
+        if self.cpu_latency_us >= 0:
+            parts.append(f"CPU wake-up latency <= {self.cpu_latency_us} us")
         return ", ".join(parts)
 
 
@@ -78,6 +90,7 @@ class Rights:
     cap_sys_nice: bool
     cap_ipc_lock: bool
     allowed_cpus: frozenset[int]
+    cpu_latency_writable: bool = False  # /dev/cpu_dma_latency may be opened for writing
 
 
 @dataclass(frozen=True)
@@ -85,6 +98,7 @@ class Result:
     granted: bool  # everything asked was had
     missing: str  # what was not, "" when granted
     realtime: bool  # the thread runs under fifo/rr and everything asked was had (status `realtime`)
+    latency_fd: int | None = None  # the open PM QoS request (cpu_latency_us): held, never closed, until the process exits
 
 
 def _limit(v: int) -> str:
@@ -111,6 +125,9 @@ def missing(cfg: RealtimeConfig, rights: Rights) -> list[str]:
     if outside:
         out.append(f"CPUs {','.join(map(str, outside))} not allowed (the process may use "
                    f"{','.join(map(str, sorted(rights.allowed_cpus)))})")
+    if cfg.cpu_latency_us >= 0 and not rights.cpu_latency_writable:
+        out.append(f"cpu_latency_us = {cfg.cpu_latency_us} refused: {CPU_LATENCY_DEV} is not writable "
+                   f"(root, or a udev rule giving this user write access)")
     return out
 
 
@@ -131,7 +148,8 @@ def read_rights() -> Rights:
     return Rights(rtprio=resource.getrlimit(resource.RLIMIT_RTPRIO)[0],
                   memlock=resource.getrlimit(resource.RLIMIT_MEMLOCK)[0],
                   cap_sys_nice=bool(caps >> CAP_SYS_NICE & 1), cap_ipc_lock=bool(caps >> CAP_IPC_LOCK & 1),
-                  allowed_cpus=frozenset(os.sched_getaffinity(0)))
+                  allowed_cpus=frozenset(os.sched_getaffinity(0)),
+                  cpu_latency_writable=os.access(CPU_LATENCY_DEV, os.W_OK))
 
 
 def refusal(cfg: RealtimeConfig, where: str, rights: Rights | None = None) -> str | None:
@@ -196,6 +214,12 @@ def apply_process(cfg: RealtimeConfig, what: str = "realtime") -> Result:
             ok = libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0
         if not ok:
             problems.append(f"mlockall refused by the kernel: {os.strerror(ctypes.get_errno())}")
+    latency_fd = None
+    if cfg.cpu_latency_us >= 0 and not any(p.startswith("cpu_latency_us") for p in problems):
+        try:
+            latency_fd = hold_cpu_latency(cfg.cpu_latency_us)
+        except OSError as e:
+            problems.append(f"cpu_latency_us = {cfg.cpu_latency_us} refused by the kernel: {os.strerror(e.errno or 0)}")
     text = "; ".join(problems)
     if problems:
         fallback = "running at normal priority" if cfg.realtime_policy and not sched_ok else "running without it"
@@ -203,7 +227,36 @@ def apply_process(cfg: RealtimeConfig, what: str = "realtime") -> Result:
     else:
         others = f", the other threads at {others_priority(cfg)}" if cfg.realtime_policy else ""
         log.info("%s: %s%s", what, cfg.describe(), others)
-    return Result(granted=not problems, missing=text, realtime=cfg.realtime_policy and not problems)
+    # realtime (status) is the scheduling and the memory lock: a refused wake-up latency is warned of, not fatal to it
+    sched_problems = [p for p in problems if not p.startswith("cpu_latency_us")]
+    return Result(granted=not problems, missing=text, realtime=cfg.realtime_policy and not sched_problems,
+                  latency_fd=latency_fd)
+
+
+def hold_cpu_latency(us: int) -> int:
+    """Open the PM QoS CPU latency request at `us` microseconds; the returned fd holds it until closed.
+
+    The kernel takes a binary 32-bit integer (an ASCII hex string is also accepted); reading the
+    device gives the current system-wide target, the smallest request held."""
+    fd = os.open(CPU_LATENCY_DEV, os.O_RDWR | os.O_CLOEXEC)
+    try:
+        os.write(fd, us.to_bytes(4, "little", signed=True))
+    except OSError:
+        os.close(fd)
+        raise
+    return fd
+
+
+def cpu_latency_target_us() -> int | None:
+    """The system-wide PM QoS CPU latency target now (us), or None if it cannot be read."""
+    try:
+        fd = os.open(CPU_LATENCY_DEV, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        return int.from_bytes(os.read(fd, 4), "little", signed=True)
+    finally:
+        os.close(fd)
 
 
 def apply_thread(cfg: RealtimeConfig, process: Result, what: str = "realtime") -> Result:
@@ -223,4 +276,5 @@ def apply_thread(cfg: RealtimeConfig, process: Result, what: str = "realtime") -
             problems.append(f"CPUs {','.join(map(str, cfg.cpus))} refused: {os.strerror(e.errno)}")
             log.warning("%s: %s", what, problems[-1])
     text = "; ".join(problems)
-    return Result(granted=not problems, missing=text, realtime=cfg.realtime_policy and not problems)
+    own = problems[1:] if process.missing else problems  # this thread's own refusals
+    return Result(granted=not problems, missing=text, realtime=process.realtime and not own, latency_fd=process.latency_fd)

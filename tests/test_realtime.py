@@ -62,6 +62,11 @@ def _daemon_with(tmp_path, **overrides):
     ("cpus", "[1024]", "[realtime] cpus: must be a list of distinct CPU numbers in [0, 1023]"),
     ("cpus", "1", "[realtime] cpus: must be a list of distinct CPU numbers"),
     ("cpus", '["1"]', "[realtime] cpus: must be a list of distinct CPU numbers"),
+    ("cpu_latency_us", "-2", "[realtime] cpu_latency_us: must be -1 (leave the system's) or a whole number of us in "
+                             "[0, 2000000000], got -2"),
+    ("cpu_latency_us", "2000000001", "[realtime] cpu_latency_us: must be -1 (leave the system's) or a whole number"),
+    ("cpu_latency_us", "0.5", "[realtime] cpu_latency_us: must be -1 (leave the system's) or a whole number"),
+    ("cpu_latency_us", "false", "[realtime] cpu_latency_us: must be -1 (leave the system's) or a whole number"),
 ])
 def test_bad_values_are_refused_naming_file_key_and_range(tmp_path, key, value, message):
     with pytest.raises(ConfigError) as e:
@@ -88,8 +93,8 @@ def test_the_section_is_required_and_closed(tmp_path, base):
     with pytest.raises(ConfigError, match=re.escape(f"{copy}: realtime: missing: add a [realtime] section")):
         loader(copy)
     copy.write_text(copy.read_text() + "\n[realtime]" + section + "\nnice = -5\n")
-    with pytest.raises(ConfigError, match=re.escape("[realtime] nice: unknown key (allowed: cpus, lock_memory, "
-                                                    "policy, priority, required)")):
+    with pytest.raises(ConfigError, match=re.escape("[realtime] nice: unknown key (allowed: cpu_latency_us, cpus, "
+                                                    "lock_memory, policy, priority, required)")):
         loader(copy)
 
 
@@ -119,6 +124,15 @@ def test_each_missing_right_is_named():
     assert rt.missing(lock_only, rt.Rights(99, 64 << 10, True, False, frozenset({0}))) == [
         "mlockall refused: RLIMIT_MEMLOCK is 64 KiB (must be unlimited: MCL_FUTURE would fail every allocation past it) "
         "and no CAP_IPC_LOCK"]
+
+
+def test_a_cpu_latency_needs_the_device_and_minus_one_asks_nothing():
+    lat = rt.RealtimeConfig("other", 0, False, (), True, cpu_latency_us=0)
+    assert rt.missing(lat, NONE) == ["cpu_latency_us = 0 refused: /dev/cpu_dma_latency is not writable "
+                                     "(root, or a udev rule giving this user write access)"]
+    assert rt.missing(lat, rt.Rights(0, 0, False, False, frozenset({0}), cpu_latency_writable=True)) == []
+    assert rt.refusal(lat, "f.toml", NONE).startswith("f.toml: [realtime] required = true: cpu_latency_us = 0 refused")
+    assert rt.missing(rt.RealtimeConfig("other", 0, False, (), True, cpu_latency_us=-1), NONE) == []
 
 
 def test_refusal_only_when_required():
@@ -269,3 +283,27 @@ def test_as_root_the_tick_and_step_threads_run_fifo_above_their_processes(shared
         s.stop()
         d.stop()
     assert not [ln for ln in d.lines + s.lines if "WARNING" in ln], d.output() + s.output()
+
+
+def test_as_root_cpu_latency_is_held_while_the_daemon_runs_and_withdrawn_when_it_stops(shared_dir):
+    """cpu_latency_us = 0: the kernel's PM QoS target reads 0 while the daemon runs (its request
+    is an open fd on the device) and returns to what it was once the daemon has exited."""
+    _need_root()
+    before = rt.cpu_latency_target_us()
+    assert before is not None and before > 0, before  # nothing else here holds a request
+    name = f"rtl{os.getpid() % 10**5}"
+    ctl, cfg = _config(shared_dir, name, **{"realtime.cpu_latency_us": "0", "realtime.required": "true"})
+    d = Process(["controller", "--config", str(cfg)])
+    obs = Observer(name, (f"tcp/127.0.0.1:{ctl}",))
+    try:
+        wait_for(lambda: obs.status or d.proc.poll() is not None, 30, "the daemon's status")
+        assert d.proc.poll() is None, d.output()
+        assert rt.cpu_latency_target_us() == 0
+        fds = [os.readlink(f"/proc/{d.proc.pid}/fd/{f}") for f in os.listdir(f"/proc/{d.proc.pid}/fd")]
+        assert fds.count(rt.CPU_LATENCY_DEV) == 1, fds
+        assert obs.status[-1][1]["realtime"] is True
+    finally:
+        obs.close()
+        d.stop()
+    assert rt.cpu_latency_target_us() == before
+    assert not [ln for ln in d.lines if "WARNING" in ln], d.output()
