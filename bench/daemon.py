@@ -24,6 +24,10 @@ quiet transport. The bench's own threads (the nav publisher and its Zenoh thread
 main thread, which starts the daemons) run SCHED_FIFO at priority 10 under --load when
 the process may, in both columns alike, so the load delays the daemon and not the
 instrument; priority 10 is below the daemon's 20, so the bench never preempts its tick.
+
+Every run also reports the host's steal over its window (bench/host.py: the busiest CPU's
+share of time the hypervisor gave to others, when nothing in the guest runs): on a VM a
+missed-deadline figure means little without it.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import host
 from clients.launch import controller, daemon_config, free_port, wait_for
 from service import bus, validate
 from service.config import ZenohConfig
@@ -210,7 +215,9 @@ def run_rate(rate_hz: float, seconds: float, realtime: str | None = None, bench_
         if not armed and not bench_fifo:
             raise RuntimeError(f"the daemon refused to arm: {reason}")
         n0 = len(statuses)
+        cpu0 = host.snapshot()
         time.sleep(seconds)
+        stolen = host.max_steal(cpu0, host.snapshot())  # what the hypervisor took meanwhile: nothing in the guest ran
         stop.set()
         th.join(1)
         window = [x for x in statuses[n0:] if x["period_error_us"]["n"] > 0]
@@ -243,6 +250,7 @@ def run_rate(rate_hz: float, seconds: float, realtime: str | None = None, bench_
             "nav_age_ms": agg("nav_age_ms"),
             "latency_us": {"p50": float(np.percentile(lat, 50) * 1e6), "p99": float(np.percentile(lat, 99) * 1e6), "n": int(len(lat))},
             "gains": "soft (K2 = 100, 100, 60)" if rate_hz < 352 else "Appendix I",
+            "steal_pct": 100.0 * stolen,  # the busiest CPU's share stolen by the host over the window (bench/host.py)
         }
     finally:
         stop.set()
@@ -298,13 +306,13 @@ def _print_load(r: dict) -> None:
         print("note: the bench's own threads could not get SCHED_FIFO (not root?): the load also delays the "
               "bench's nav publisher and its e2e timestamps")
     print("| rate | realtime | granted | missed | period error us p50/p99/max | compute us p50/p99 | "
-          "e2e us p50/p99 | ratio | modes |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "e2e us p50/p99 | ratio | host steal | modes |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for x in r["runs"]:
         pe, cp, lt = x["period_error_us"], x["compute_us"], x["latency_us"]
         print(f"| {x['rate_hz']:.0f} Hz | {x['realtime']} | {_granted(x)} | {x['missed_pct']:.2f} % | "
               f"{pe['p50']:.0f} / {pe['p99']:.0f} / {pe['max']:.0f} | {cp['p50']:.0f} / {cp['p99']:.0f} | "
-              f"{lt['p50']:.0f} / {lt['p99']:.0f} | {x['latency_ratio']:.2f} | {', '.join(x['modes'])}"
+              f"{lt['p50']:.0f} / {lt['p99']:.0f} | {x['latency_ratio']:.2f} | {x['steal_pct']:.1f} % | {', '.join(x['modes'])}"
               f"{'' if x['armed'] else ' (arm refused: ' + x['arm_reason'] + ')'} |")
     t = r["load_targets"]
     per_core = "" if r["load"] == r["cpus"] else f" (stated for one busy process per core, {r['cpus']}; this run: {r['load']})"
@@ -352,12 +360,13 @@ def main(json_out: bool = False, seconds: float = 30.0, load: int | None = None,
     print(f"bare zenoh-python round trip on loopback: p50 {b['rtt_p50_us']:.0f} us, p99 {b['rtt_p99_us']:.0f} us "
           f"(one way ~{b['one_way_p50_us']:.0f} us)")
     print(f"{'rate':>6} {'missed':>8} {'period err us p50/p99/max':>27} {'compute us p50/p99/max':>24} "
-          f"{'cpu us p50/p99':>15} {'nav age ms p50/p99':>19} {'e2e us p50/p99':>16} {'ratio':>6}")
+          f"{'cpu us p50/p99':>15} {'nav age ms p50/p99':>19} {'e2e us p50/p99':>16} {'ratio':>6} {'steal':>6}")
     for x in r["runs"]:
         pe, cp, cc, na, lt = x["period_error_us"], x["compute_us"], x["compute_cpu_us"], x["nav_age_ms"], x["latency_us"]
         print(f"{x['rate_hz']:>6.0f} {x['missed_pct']:>7.2f}% {pe['p50']:>8.0f}/{pe['p99']:>6.0f}/{pe['max']:>7.0f}   "
               f"{cp['p50']:>7.0f}/{cp['p99']:>5.0f}/{cp['max']:>6.0f}   {cc['p50']:>6.0f}/{cc['p99']:>6.0f}   "
-              f"{na['p50']:>8.2f}/{na['p99']:>6.2f}   {lt['p50']:>7.0f}/{lt['p99']:>6.0f} {x['latency_ratio']:>6.2f}")
+              f"{na['p50']:>8.2f}/{na['p99']:>6.2f}   {lt['p50']:>7.0f}/{lt['p99']:>6.0f} {x['latency_ratio']:>6.2f} "
+              f"{x['steal_pct']:>5.1f}%")
     t = r["targets"]
     print(f"targets at 1 kHz: missed < {t['missed_pct']} %, period p99 < {t['period_p99_us']:g} us, "
           f"compute p99 < {t['compute_p99_us']:g} us, e2e ratio <= {t['latency_ratio']}")
