@@ -25,9 +25,10 @@ What a process needs (sched(7), setrlimit(2), mlock(2)):
 - CPU wake-up latency (`cpu_latency_us`, >= 0): write access to /dev/cpu_dma_latency (root,
   or a udev rule). The process holds the kernel's PM QoS request open for as long as it runs
   (closing it, or exiting, withdraws it), as cyclictest does: no idle CPU enters an idle state
-  slower to leave than that. Measured (issue 13), on a quiet 2-vCPU KVM guest whose idle is
-  haltpoll: the 1 kHz tick's compute p50 174 -> 115-131 us, p99 297 -> 205-235 us, because a
-  halted vCPU wakes with cold caches; under a load of one busy process per core no CPU idles,
+  slower to leave than that. Measured (issue 13) on a 2-vCPU KVM guest whose idle is haltpoll:
+  `service.core.tick` after a 0.9 ms sleep costs 69-80 us, 37-48 us with 0 held (a halted vCPU
+  wakes with cold caches); in the daemon's tick the gain is within the host's run-to-run spread
+  (docs/daemon.md). Under a load of one busy process per core no CPU idles,
   and it changes nothing. It costs idle power: an idle CPU polls instead of halting.
 
 Without them the thread runs at normal priority after one warning that names what is
