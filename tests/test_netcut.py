@@ -49,6 +49,11 @@ from conftest import skip_unless_ci
 from sitl import Observer
 
 NAV_TIMEOUT = 0.1
+# The nav rate monitor counts over 1 s here, not the shipped 0.2 s: this test is about the cut, which the
+# nav timeout catches first. CI once saw the 1 kHz nav stream dip below the certified 352 Hz over 0.2 s
+# while the vehicle was still driving to its goal, before any cut (a host stall), and the daemon went to
+# FAILSAFE as it should. The rate monitor has its own test (test_faults).
+NAV_RATE_WINDOW = 1.0
 COMMAND_TIMEOUT = 0.1
 RECOVERY_BOUND = 30.0
 ZENOH_LEASE = 10.0  # Zenoh's default transport lease, s: the embedded peer config keeps it
@@ -157,6 +162,12 @@ def thrust(s: dict) -> float:
     return max(abs(x) for x in s["tau"])
 
 
+def nav_rates(obs) -> str:
+    """The nav rate the daemon counted, as its statuses reported it (for a failure's message)."""
+    hz = [s["nav_rate_hz"] for _, s in list(obs.status) if s.get("nav_rate_hz") is not None]
+    return f" (nav rate at the daemon over {len(hz)} statuses: min {min(hz):.0f} Hz, last {hz[-1]:.0f} Hz)" if hz else ""
+
+
 def rejected_nav(status: dict) -> dict[str, int]:
     """The daemon's count of rejected nav samples by reason."""
     return dict((status.get("rejected") or {}).get("nav", {}))
@@ -175,7 +186,8 @@ class System:
         try:
             n = self.net
             self.daemon_cfg = node_config(DAEMON_CONFIG, tmp_path, name, (n.daemon_ip, n.daemon_obs_ip), (n.plant_ip,), **{
-                "reference_model.omega": "1.5", "watchdog.nav_timeout_s": str(NAV_TIMEOUT)})
+                "reference_model.omega": "1.5", "watchdog.nav_timeout_s": str(NAV_TIMEOUT),
+                "watchdog.nav_rate_window_s": str(NAV_RATE_WINDOW)})
             self.sim_cfg = node_config(SIM_CONFIG, tmp_path, name, (n.plant_ip, n.plant_obs_ip), (n.daemon_ip,), **{
                 "disturbance.current_on_s": "0.0", "sim.command_timeout_s": str(COMMAND_TIMEOUT)})
             self.daemon = ns_process(n.a, ["controller", "--config", str(self.daemon_cfg)])
@@ -219,7 +231,7 @@ def test_network_cut_fails_safe_then_recovers(system, cut_s):
     r = system.cli("arm")
     assert r.returncode == 0, r.stdout + r.stderr
     r = system.cli("goto", "1", "0", "0", "--wait")
-    assert r.returncode == 0 and "arrived" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "arrived" in r.stdout, r.stdout + r.stderr + nav_rates(obs)
     wait_for(lambda: obs.sim and thrust(obs.sim[-1][1]) > 5.0, 5.0, "thrust against the current")
     before = thrust(obs.sim[-1][1])
     conns_before = system.net.ab_connections()
