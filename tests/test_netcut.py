@@ -46,14 +46,12 @@ import pytest
 
 from clients.launch import DAEMON_CONFIG, ROOT, SIM_CONFIG, Process, configure, wait_for
 from conftest import skip_unless_ci
-from sitl import Observer
+from sitl import NAV_RATE_WINDOW, Observer
 
 NAV_TIMEOUT = 0.1
-# The nav rate monitor counts over 1 s here, not the shipped 0.2 s: this test is about the cut, which the
-# nav timeout catches first. CI once saw the 1 kHz nav stream dip below the certified 352 Hz over 0.2 s
-# while the vehicle was still driving to its goal, before any cut (a host stall), and the daemon went to
-# FAILSAFE as it should. The rate monitor has its own test (test_faults).
-NAV_RATE_WINDOW = 1.0
+# the nav rate counted over sitl.NAV_RATE_WINDOW (1 s), as in the other SITL tests: over the shipped 0.2 s,
+# CI saw this test's 1 kHz nav dip below the certified 352 Hz in the goto, before any cut (FAILSAFE, as it
+# should be). The cut itself is caught by the nav timeout.
 COMMAND_TIMEOUT = 0.1
 RECOVERY_BOUND = 30.0
 ZENOH_LEASE = 10.0  # Zenoh's default transport lease, s: the embedded peer config keeps it
