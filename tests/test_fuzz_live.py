@@ -181,7 +181,13 @@ def test_live_fuzz_while_tracking(tmp_path):
     fuzzed = sorted(math.hypot(*st["error"][:2]) for st in during if st["error"])
     p95_base, p95, err = base[int(0.95 * len(base))], fuzzed[int(0.95 * len(fuzzed))], fuzzed[-1]
     # the fuzzer takes most of a core here, so samples wait longer: +3 mm is 6 ms more at 0.5 m/s
-    assert p95 <= 2.0 * p95_base + 0.003 and err < 0.025, (p95_base, p95, err)
+    # a failure names what the host did meanwhile: its steal, the loop's rate, the nav age the daemon saw
+    age = sorted(st["nav_last_ms"] for st in during if st.get("nav_last_ms") is not None)
+    assert p95 <= 2.0 * p95_base + 0.003 and err < 0.025, (
+        f"p95 {p95 * 1e3:.1f} mm (without fuzz {p95_base * 1e3:.1f}), max {err * 1e3:.1f} mm; host steal {stolen:.1%}, "
+        f"loop {ticks / span:.1f} Hz, missed {missed / ticks:.2%}; nav age at the status p50/p95/max "
+        f"{age[len(age) // 2]:.1f}/{age[int(0.95 * len(age))]:.1f}/{age[-1]:.1f} ms; modes "
+        f"{sorted({(st['mode'], st['reason']) for st in during})}" if age else "no nav age")
     # the counters account for every payload
     grew = {k: _rejected(after).get(k, 0) - _rejected(before).get(k, 0) for k in summary["sent_per_key"]}
     assert grew == summary["sent_per_key"], (grew, summary["sent_per_key"])
