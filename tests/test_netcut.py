@@ -49,9 +49,6 @@ from conftest import skip_unless_ci
 from sitl import NAV_RATE_WINDOW, Observer
 
 NAV_TIMEOUT = 0.1
-# the nav rate counted over sitl.NAV_RATE_WINDOW (1 s), as in the other SITL tests: over the shipped 0.2 s,
-# CI saw this test's 1 kHz nav dip below the certified 352 Hz in the goto, before any cut (FAILSAFE, as it
-# should be). The cut itself is caught by the nav timeout.
 COMMAND_TIMEOUT = 0.1
 RECOVERY_BOUND = 30.0
 ZENOH_LEASE = 10.0  # Zenoh's default transport lease, s: the embedded peer config keeps it
@@ -183,6 +180,9 @@ class System:
         self.daemon = self.plant = self.obs = None
         try:
             n = self.net
+            # the nav rate counted over sitl.NAV_RATE_WINDOW (1 s), as in the other SITL tests: over the shipped 0.2 s,
+            # CI saw this test's 1 kHz nav dip below the certified 352 Hz in the goto, before any cut (FAILSAFE, as it
+            # should be). The cut itself is caught by the nav timeout.
             self.daemon_cfg = node_config(DAEMON_CONFIG, tmp_path, name, (n.daemon_ip, n.daemon_obs_ip), (n.plant_ip,), **{
                 "reference_model.omega": "1.5", "watchdog.nav_timeout_s": str(NAV_TIMEOUT),
                 "watchdog.nav_rate_window_s": str(NAV_RATE_WINDOW)})

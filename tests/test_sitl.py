@@ -106,10 +106,10 @@ def test_daemon_paused_and_resumed(system):
     t_cont = time.monotonic()
     # the daemon lives on: status flows again, armed (ACTIVE, or HOLD after a FAILSAFE on the stale nav it woke to),
     # with the nav it counted over its window back above the certified minimum: the freeze left a gap in that
-    # window, and a status sent as it woke may predate the FAILSAFE the gap brings (CI: the goto below aborted)
+    # window, and a status sent as it woke may predate the FAILSAFE the gap brings (a clean-clone run here: the goto below aborted)
     _, s = wait_for(lambda: next(((t, s) for t, s in list(system.obs.status) if t > t_cont and s["mode"] in ("ACTIVE", "HOLD")
                                   and (s.get("nav_rate_hz") or 0.0) >= s["nav_rate_min_hz"]), None),
-                    10.0, "ACTIVE or HOLD after SIGCONT, its nav rate counted above the certified minimum")
+                    5.0, "ACTIVE or HOLD after SIGCONT, its nav rate counted above the certified minimum")
     # and it tracks a goal again, without being re-armed
     r = system.cli("goto", "1", "0", "0", "--wait", "--tolerance", "0.05", "--wait-timeout", "60")
     assert r.returncode == 0 and "arrived" in r.stdout, r.stdout + r.stderr
