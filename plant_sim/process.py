@@ -146,7 +146,7 @@ class Plant:
             due = cap
         return max(0, due)
 
-    def _on_step(self, now: float, overrun: bool) -> None:
+    def _on_step(self, now: float, skipped: int) -> None:
         if self.face is not None:  # ArduSub face: its motors' thrust (mixing, curve) drives the thrusters
             targets = self.face.thruster_targets(now)
         else:

@@ -43,6 +43,11 @@ _isfinite = math.isfinite
 _new, _setattr = object.__new__, object.__setattr__
 Vec3 = tuple[float, ...]  # one entry per DOF (3: surge, sway, yaw; 4: surge, sway, heave, yaw)
 ZERO: Vec3 = (0.0, 0.0, 0.0)
+# a tick after a stall integrates the time the loop missed, up to this (the plant's own bound, plant_sim.process);
+# a longer stall is lost time, and the watchdog's nav timeout and overrun limit see it
+CATCH_UP_MAX_S = 0.1
+# the reference model's longest step when it catches up: 10 ms is omega dt <= 0.015 at the configs' omega (<= 1.5 rad/s)
+REF_STEP_MAX_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -78,15 +83,17 @@ class Inputs:
     nav_rate_hz: float | None = None  # measured nav rate (service.watchdog.RateWindow), None: not known yet
     vehicle: VehicleState | None = None  # the vehicle as the MAVLink bridge sees it; None: no bridge
     shore_gone_t: float | None = None  # monotonic time the shore's presence went (or the start, never seen); None: present
+    periods: int = 1  # control periods since the last tick: 1 + the deadlines the loop skipped
 
     def __init__(self, now: float, nav: Nav | None, nav_fresh: Freshness, setpoint, setpoint_rx: float,
                  guidance: Freshness, requests: tuple[tuple[int, str], ...] = (), overrun: bool = False,
-                 nav_rate_hz: float | None = None, vehicle: VehicleState | None = None, shore_gone_t: float | None = None):
-        # the generated frozen __init__ sets each of the ten fields through object.__setattr__;
+                 nav_rate_hz: float | None = None, vehicle: VehicleState | None = None, shore_gone_t: float | None = None,
+                 periods: int = 1):
+        # the generated frozen __init__ sets each of the twelve fields through object.__setattr__;
         # this one builds the same (still frozen) instance in one dict update, every tick
         self.__dict__.update(now=now, nav=nav, nav_fresh=nav_fresh, setpoint=setpoint, setpoint_rx=setpoint_rx,
                              guidance=guidance, requests=requests, overrun=overrun, nav_rate_hz=nav_rate_hz,
-                             vehicle=vehicle, shore_gone_t=shore_gone_t)
+                             vehicle=vehicle, shore_gone_t=shore_gone_t, periods=periods)
 
 
 @dataclass(frozen=True)
@@ -396,12 +403,31 @@ def _path_goal(s: CoreState, now: float) -> CoreState:
     return s if goal == s.goal else replace(s, goal=goal)
 
 
-def _modelled(s: CoreState, nav: Nav, cfg: CoreConfig) -> tuple[RefState, RefState]:
-    """One reference-model step towards the goal (eta*, eta*', eta*'' of eqs 9-12) -> (the law's reference, the goal's plan)."""
+def _elapsed(inp: Inputs, cfg: CoreConfig) -> float:
+    """The time this tick integrates the reference and z3 over: its periods (1 + the deadlines the loop skipped) x dt.
+
+    The vehicle moved on while the loop stalled, so a reference that advanced one dt per tick would fall
+    behind real time (and the vehicle, held at the reference, arrive late); up to CATCH_UP_MAX_S, as the plant.
+    """
+    return cfg.dt if inp.periods <= 1 else min(inp.periods * cfg.dt, max(cfg.dt, CATCH_UP_MAX_S))
+
+
+def _ref_steps(state: RefState, goal: Vec3, cfg: CoreConfig, elapsed: float, speed_cap: float | None) -> RefState:
+    """The reference model (eqs 9-12) over `elapsed`: one step of dt on time, steps of <= REF_STEP_MAX_S after a stall."""
+    if elapsed <= REF_STEP_MAX_S:
+        return ref_step(state, goal, cfg.refm, elapsed, speed_cap)
+    n = math.ceil(elapsed / REF_STEP_MAX_S)
+    for _ in range(n):
+        state = ref_step(state, goal, cfg.refm, elapsed / n, speed_cap)
+    return state
+
+
+def _modelled(s: CoreState, nav: Nav, cfg: CoreConfig, elapsed: float) -> tuple[RefState, RefState]:
+    """The reference model over `elapsed` towards the goal (eta*, eta*', eta*'' of eqs 9-12) -> (the law's reference, the goal's plan)."""
     goal = s.goal or nav.eta
-    ref = ref_step(s.ref or RefState.at_rest(nav.eta), goal, cfg.refm, cfg.dt, s.goal_speed)
+    ref = _ref_steps(s.ref or RefState.at_rest(nav.eta), goal, cfg, elapsed, s.goal_speed)
     # the plan runs apart from the law's reference only after the reference was conditioned
-    plan = ref if s.plan is None or s.plan is s.ref else ref_step(s.plan, goal, cfg.refm, cfg.dt, s.goal_speed)
+    plan = ref if s.plan is None or s.plan is s.ref else _ref_steps(s.plan, goal, cfg, elapsed, s.goal_speed)
     if plan is not ref and _close(plan, ref):
         plan = ref  # conditioned and plan met again: one reference from here
     return ref, plan
@@ -415,7 +441,7 @@ def _reference(s: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, R
     else:
         if s.path is not None:
             s = _path_goal(s, inp.now)
-        ref, plan = _modelled(s, inp.nav, cfg)  # type: ignore[arg-type]
+        ref, plan = _modelled(s, inp.nav, cfg, _elapsed(inp, cfg))  # type: ignore[arg-type]
     same = plan is ref
     ref = limit(ref, cfg.envelope)  # the law is never asked for more than the envelope
     return s, ref, (ref if same else plan)
@@ -433,11 +459,11 @@ def _blend(tau_c: Vec3, transfer_from: Vec3, k: float) -> Vec3:
 
 def _antiwindup(s: CoreState, inp: Inputs, cfg: CoreConfig, z3_dot: Vec3, alloc: Allocation, k: float,
                 ref: RefState, plan: RefState) -> tuple[CoreState, bool]:
-    """Anti-windup: z3 += dt z3' (eq 23, forward Euler) only while the law is delivered; saturated, the reference waits."""
+    """Anti-windup: z3 += dt z3' (eq 23, forward Euler; dt the tick's elapsed time) only while the law is delivered; saturated, the reference waits."""
     now = inp.now
     saturated = any(alloc.saturated)
     integrating = s.mode in modes.ARMED and (cfg.antiwindup == "none" or (k >= 1.0 and not saturated))  # the law delivered
-    z3 = integrate_z3(s.z3, z3_dot, cfg.dt) if integrating else s.z3
+    z3 = integrate_z3(s.z3, z3_dot, _elapsed(inp, cfg)) if integrating else s.z3
     run = s.saturated_run + 1 if saturated else 0
     if cfg.antiwindup == "freeze" and run >= cfg.condition_ticks and s.source == "goal" and s.mode in modes.ARMED:
         # the reference waits for the vehicle while the thrusters cannot follow it, so

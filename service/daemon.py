@@ -340,16 +340,16 @@ class Controller:
                     break
                 take(sample, now)
 
-    def _on_tick(self, now: float, overrun: bool) -> None:
+    def _on_tick(self, now: float, skipped: int) -> None:
         self._drain_inputs(now)
-        self._step(now, overrun, self.core_cfg)
+        self._step(now, skipped, self.core_cfg)
 
     def _nav_lockstep(self, sample) -> None:
         with self._tick_lock:
             now = self.vnow
             if not self.on_nav(sample, now):
                 return  # rejected: no tick, time does not advance
-            self.loop.measure(lambda: self._step(now, False, self.core_cfg))
+            self.loop.measure(lambda: self._step(now, 0, self.core_cfg))
             self.vnow = now + self.core_cfg.dt
 
     def _setpoint_lockstep(self, sample) -> None:
@@ -360,9 +360,11 @@ class Controller:
     def _instant_tick(self) -> None:
         """A zero-length tick at the current virtual time: applies requests and setpoints, integrates nothing."""
         with self._tick_lock:
-            self._step(self.vnow, False, replace(self.core_cfg, dt=0.0))
+            self._step(self.vnow, 0, replace(self.core_cfg, dt=0.0))
 
-    def _step(self, now: float, overrun: bool, cfg) -> None:
+    def _step(self, now: float, skipped: int, cfg) -> None:
+        """One tick at `now`, `skipped` deadlines after the last (the loop's; 0 on time)."""
+        overrun = skipped > 0
         reqs = []
         while not self._requests.empty():  # cheaper than raising queue.Empty every tick
             try:
@@ -374,7 +376,7 @@ class Controller:
         elif self.shore_gone_t is None:
             self.shore_gone_t = now  # in the tick's time base (virtual in lockstep)
         inp = Inputs(now, self.nav, self.nav_fresh, self.setpoint, self.setpoint_rx, self.guidance, tuple(reqs), overrun,
-                     self.nav_rate.rate(now), self.vehicle, self.shore_gone_t if self.watch_shore else None)
+                     self.nav_rate.rate(now), self.vehicle, self.shore_gone_t if self.watch_shore else None, 1 + skipped)
         state, out = tick(self.state, inp, cfg)
         self.state, self.out = state, out
         nav_seq = inp.nav.env.seq if inp.nav is not None else -1

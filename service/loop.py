@@ -5,7 +5,8 @@ about a tenth of 1 kHz deadlines; a thread sleeping to absolute deadlines t0 + k
 misses far fewer, and never drifts. It sleeps to just before the deadline and spins the
 last `SPIN_S` (the kernel wakes it ~60-100 us late otherwise). When a deadline is missed
 by more than a period, the missed ticks are counted and skipped (no burst of catch-up
-ticks), keeping the phase of the grid.
+ticks), keeping the phase of the grid; the next tick is told how many it skipped, so that
+what integrates over time (the reference, z3) advances by the time that passed.
 """
 
 from __future__ import annotations
@@ -22,7 +23,9 @@ SPIN_S = 80e-6
 
 
 class TickLoop:
-    def __init__(self, rate_hz: float, on_tick: Callable[[float, bool], None], window: int = 5000,
+    """Calls `on_tick(start, skipped)` on every deadline: `skipped` the deadlines missed before it (0: on time)."""
+
+    def __init__(self, rate_hz: float, on_tick: Callable[[float, int], None], window: int = 5000,
                  clock: Callable[[], float] = time.monotonic, realtime: rt.RealtimeConfig | None = None,
                  name: str = "phtrack-tick", where: str = ""):
         self.period = 1.0 / rate_hz
@@ -84,14 +87,13 @@ class TickLoop:
                 start = clock()
                 cpu0 = time.thread_time()
                 late = start - deadline
-                overrun = late > T
-                if overrun:
-                    skipped = int(late / T)
+                skipped = int(late / T) if late > T else 0  # > 0: an overrun
+                if skipped:
                     self.missed += skipped
                     self.overruns += 1
                     k += skipped
                 self.period_error.add(late)
-                self.on_tick(start, overrun)
+                self.on_tick(start, skipped)
                 end = clock()
                 self.compute.add(end - start)
                 self.compute_cpu.add(time.thread_time() - cpu0)

@@ -56,7 +56,7 @@ class Loop:
         self.setpoint, self.setpoint_rx = ReferenceSample(self.env(), tuple(eta), tuple(eta_dot), tuple(eta_ddot)), self.t
         self.guidance = self.guidance.received(self.t, self.cfg.watchdog.guidance_timeout_s)
 
-    def step(self, n=1, overrun=False, stream=None):
+    def step(self, n=1, overrun=False, stream=None, periods=1):
         for _ in range(n):
             if self.nav_on:
                 self.nav = Nav(self.env(), self.x[0:3], self.x[3:6])
@@ -64,7 +64,7 @@ class Loop:
             if stream is not None:
                 self.reference(*stream(self.t))
             inp = Inputs(self.t, self.nav, self.nav_fresh, self.setpoint, self.setpoint_rx, self.guidance,
-                         tuple(self.requests), overrun, shore_gone_t=self.shore_gone_t)
+                         tuple(self.requests), overrun or periods > 1, shore_gone_t=self.shore_gone_t, periods=periods)
             self.requests = []
             self.state, out = tick(self.state, inp, self.cfg)
             self.log.append((self.t, self.state.mode, out, self.x))
@@ -72,6 +72,14 @@ class Loop:
             self.x = rk4_step(self.x, out.alloc.tau, self.current, self.cfg.dt, self.plant)
             self.t += self.cfg.dt
         return self.last
+
+    def stall(self, periods, told=True):
+        """The loop misses periods - 1 deadlines (the plant moves on under the held command, as the SITL plant
+        catches up), then ticks, told how many periods passed (as service.loop tells it) or not."""
+        for _ in range(periods - 1):
+            self.x = rk4_step(self.x, self.last.alloc.tau, self.current, self.cfg.dt, self.plant)
+            self.t += self.cfg.dt
+        return self.step(periods=periods if told else 1)
 
     def request(self, cmd, rid=1):
         self.requests.append((rid, cmd))
@@ -286,3 +294,41 @@ def test_external_reference_is_carried_to_now_at_constant_acceleration():
     np.testing.assert_allclose(r.vel, (0.6, -1.0, -0.1), rtol=0, atol=1e-15)
     assert r.acc == sample.eta_ddot
     assert _extrapolated(sample, -0.01).pos == sample.eta  # arrived "after" now (clock jitter): never carried back
+
+
+@pytest.mark.parametrize("told", [True, False])
+def test_a_tick_after_a_stall_advances_the_reference_by_the_time_that_passed(dcfg, cfg, told):
+    # a 60 m leg at v_max; the stalled loop misses 20 of every 100 deadlines (a 20 ms stall every 0.1 s)
+    steady, stalled = Loop(dcfg, cfg, current=(5.0, 2.0, 0.0)), Loop(dcfg, cfg, current=(5.0, 2.0, 0.0))
+    for lp in (steady, stalled):
+        lp.step()
+        lp.request("arm")
+        lp.goal((60.0, 0.0, 0.0))
+        lp.run_until(5.0)
+    steady.run_until(25.0)
+    worst = 0.0
+    for _ in range(200):
+        stalled.step(79)
+        out = stalled.stall(21, told)
+        worst = max(worst, abs(stalled.x[0] - out.plan.pos[0]))
+    assert stalled.t == pytest.approx(steady.t) and stalled.state.mode == steady.state.mode == modes.ACTIVE
+    lag = steady.last.plan.pos[0] - stalled.last.plan.pos[0]
+    print(f"\nlag {lag * 1e3:.2f} mm, worst {worst * 1e3:.2f} mm")
+    if told:  # on time, and held to it: the vehicle coasted through each stall on the held command
+        assert abs(lag) < 0.005 and abs(steady.x[0] - stalled.x[0]) < 0.01 and worst < 0.005, (lag, worst)
+    else:  # one dt per tick: the reference (and the vehicle held to it) lose a fifth of the time
+        assert lag > 1.5, lag
+
+
+def test_a_long_stall_advances_the_reference_by_at_most_the_catch_up_bound(dcfg, cfg):
+    from service.core import CATCH_UP_MAX_S
+
+    lp = Loop(dcfg, cfg)
+    lp.step()
+    lp.request("arm")
+    lp.goal((60.0, 0.0, 0.0))
+    before = lp.run_until(10.0).plan
+    after = lp.stall(3000).plan  # 3 s missed
+    moved = after.pos[0] - before.pos[0]
+    assert 0.9 * CATCH_UP_MAX_S * before.vel[0] < moved <= CATCH_UP_MAX_S * dcfg.reference_model.v_max + 1e-3, moved
+    assert all(map(math.isfinite, lp.state.z3)) and lp.state.mode == modes.ACTIVE
