@@ -46,7 +46,9 @@ from service.rc_channels import NEUTRAL8
 log = logging.getLogger("phtrack.controller")
 LOG_BURST_S = 5.0  # a rejected-input reason is logged at most once per this period
 STOP_ZERO_REPEATS = 3  # zero commands published on the way out
-INPUT_RING = 64  # samples kept per input between two ticks; older ones are dropped
+# samples kept per input between two ticks, older ones dropped uncounted: a 0.1 s stall (the catch-up bound) at
+# 2.5 kHz, so that 1 kHz nav beside a flood of bad samples is still counted whole (64 lost some on a stalling host)
+INPUT_RING = 256
 
 
 class LockstepTicks:

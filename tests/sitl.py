@@ -226,7 +226,8 @@ class System:
     """The real daemon and plant over loopback (the paper ROV, or the 4-DOF one with `four_dof`)."""
 
     def __init__(self, tmp_path, name: str, sim_overrides: dict | None = None, realtime: bool = True,
-                 four_dof: bool = False, daemon_overrides: dict | None = None, truth_every: int | None = None):
+                 four_dof: bool = False, daemon_overrides: dict | None = None, truth_every: int | None = None,
+                 daemon_env: dict | None = None):
         sim_overrides = sim_overrides or {}
         self.name, self.tmp = name, tmp_path
         self.ctl, self.plant_port = free_port(), free_port()
@@ -240,7 +241,7 @@ class System:
             "watchdog.nav_rate_window_s": str(NAV_RATE_WINDOW), **rt, **(daemon_overrides or {})})
         self.sim_cfg = sim_config(tmp_path, name, self.plant_port, self.ctl, **bases[1], **{
             "disturbance.current_on_s": "0.0", "sim.command_timeout_s": "0.1", **rt, **sim_overrides})
-        self.daemon = Process(["controller", "--config", str(self.daemon_cfg)])
+        self.daemon = Process(["controller", "--config", str(self.daemon_cfg)], daemon_env)
         self.plant = Process(["sim", "--config", str(self.sim_cfg)])
         self.obs = None
         try:

@@ -10,8 +10,10 @@ Pass, all of it measured on the running processes:
 - the daemon never leaves ACTIVE/HOLD; the tracking error's p95 stays within twice (+3 mm)
   what it is in the 10 s before the fuzzer starts, and its maximum < 25 mm;
 - the daemon's reject counters grow by exactly what the fuzzer sent, key by key;
-- its RSS does not grow by what a leak per payload would add: < 512 KiB between 10 s in and
-  the end (Python's allocator and Zenoh's buffers settle in the first seconds).
+- its heap does not grow by what a leak per payload would add: glibc's bytes in use (which hold
+  Zenoh's buffers too) < 512 KiB and Python's allocated blocks < 4000 between 10 s in and the end
+  (bench/memprobe, once a second). Not RSS: with mlockall (the shipped [realtime]) every page the
+  heap ever touched stays resident, so a stall that fills the input rings raises it for good.
 The generator itself is checked first, without a bus: each payload it makes is refused.
 """
 
@@ -24,7 +26,7 @@ import random
 import time
 
 from bench import host
-from bench.soak import mem_kib
+from bench.soak import PROBE_DIR, mem_kib
 from clients.fuzz import payload_for
 from clients.launch import Process, wait_for
 from service import bus
@@ -98,7 +100,10 @@ def _rejected(status: dict) -> dict[str, int]:
 def test_live_fuzz_while_tracking(tmp_path):
     # realtime on, from the config files' [realtime] (the tick and step threads SCHED_FIFO 20, as on a vehicle):
     # the daemon and the plant hold 1 kHz while the fuzzer and the test take the CPU
-    s = System(tmp_path, f"fz{int(time.monotonic() * 1000) % 10**6}", realtime=True, daemon_overrides=TUNED_GAINS)
+    probe = tmp_path / "daemon-probe.jsonl"  # the daemon's heap from inside, once a second
+    env = {"PYTHONPATH": os.pathsep.join(filter(None, (str(PROBE_DIR), os.environ.get("PYTHONPATH")))),
+           "PHTRACK_MEMPROBE_OUT": str(probe), "PHTRACK_MEMPROBE_EVERY_S": "1", "PHTRACK_MEMPROBE_TYPES_EVERY": "0"}
+    s = System(tmp_path, f"fz{int(time.monotonic() * 1000) % 10**6}", realtime=True, daemon_overrides=TUNED_GAINS, daemon_env=env)
     bound = _wrench_bound(load_daemon(s.daemon_cfg).vehicle)
     commands = {"wrench": 0, "thrusters": 0}
     per_second: dict[int, int] = {}  # wrench commands per whole second of the daemon's own stamp (wall clock)
@@ -190,14 +195,27 @@ def test_live_fuzz_while_tracking(tmp_path):
         f"{sorted({(st['mode'], st['reason']) for st in during})}" if age else "no nav age")
     # the counters account for every payload
     grew = {k: _rejected(after).get(k, 0) - _rejected(before).get(k, 0) for k in summary["sent_per_key"]}
-    assert grew == summary["sent_per_key"], (grew, summary["sent_per_key"])
-    # memory
-    # memory: the soak measures ~3 KiB/min of slow growth (README); the last 20 s of the flood must not
-    # add 512 KiB (a per-payload leak of 16 bytes would: 40 000 payloads x 16 B = 625 KiB)
-    settled = [kib for t, kib in rss if t >= 10.0]
-    growth = max(settled) - settled[0]
-    assert growth < 512, rss
+    by_reason = {k: {r: n - before["rejected"].get(k, {}).get(r, 0) for r, n in after["rejected"].get(k, {}).items()
+                     if n != before["rejected"].get(k, {}).get(r, 0)} for k in summary["sent_per_key"]}
+    assert grew == summary["sent_per_key"], json.dumps({"counted": grew, "sent": summary["sent_per_key"], "counted_by_reason": by_reason,
+                                                        "sent_by_kind": summary["sent"]})
+    # memory: the soak measures a flat heap (README); the last 20 s of the flood must not add 512 KiB in use
+    # (a per-payload leak of 16 bytes would: 40 000 payloads x 16 B = 625 KiB) nor 4000 Python blocks (one object
+    # kept per payload: 40 000). Medians of three samples at each end, so that samples held in a ring across
+    # a stall do not count as growth.
+    rows = [json.loads(line) for line in probe.read_text().splitlines()]
+    settled = [r for r in rows if t_start_w + 10.0 <= r["t"] <= t_end_w]
+    assert len(settled) >= 10, f"{len(rows)} probe samples, {len(settled)} in the flood's last 20 s"
+
+    def grown(f):
+        first, last = sorted(map(f, settled[:3])), sorted(map(f, settled[-3:]))
+        return last[1] - first[1]
+
+    inuse, blocks = grown(lambda r: r["malloc"]["inuse_kib"]), grown(lambda r: r["blocks"])
+    trace = " ".join(f"{r['t'] - t_start_w:.0f}s:{r['malloc']['inuse_kib']}/{r['blocks']}" for r in rows)
+    assert inuse < 512 and blocks < 4000, f"in use +{inuse} KiB, blocks +{blocks} (s: KiB in use/blocks) {trace}"
+    growth = max(kib for t, kib in rss if t >= 10.0) - next(kib for t, kib in rss if t >= 10.0)
     print(f"\nfuzz: {summary['payloads']} payloads in {summary['seconds']:.1f} s ({summary['rate_hz']:.0f}/s) "
           f"{summary['sent_per_key']}; commands {commands}, the slowest second {min(per_second.get(k, 0) for k in seconds)}; loop {ticks / span:.1f} Hz, missed {missed / ticks:.3%}; "
           f"host steal {stolen:.1%}; tracking error p95 {p95 * 1e3:.2f} mm (without fuzz {p95_base * 1e3:.2f}), max {err * 1e3:.2f} mm; daemon RSS {rss[0][1]} -> {rss[-1][1]} KiB "
-          f"(+{growth} KiB after 10 s)")
+          f"(+{growth} KiB after 10 s); heap in use +{inuse} KiB, Python blocks {blocks:+d} after 10 s")
