@@ -215,6 +215,10 @@ def apply_process(cfg: RealtimeConfig, what: str = "realtime") -> Result:
             ok = libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0
         if not ok:
             problems.append(f"mlockall refused by the kernel: {os.strerror(ctypes.get_errno())}")
+        else:  # every page touched from here stays: touch the heap's headroom now, not in a burst after a stall
+            from service.runtime import reserve_locked_heap
+
+            reserve_locked_heap()
     latency_fd = None
     if cfg.cpu_latency_us >= 0 and not any(p.startswith("cpu_latency_us") for p in problems):
         try:

@@ -218,4 +218,4 @@ def test_live_fuzz_while_tracking(tmp_path):
     print(f"\nfuzz: {summary['payloads']} payloads in {summary['seconds']:.1f} s ({summary['rate_hz']:.0f}/s) "
           f"{summary['sent_per_key']}; commands {commands}, the slowest second {min(per_second.get(k, 0) for k in seconds)}; loop {ticks / span:.1f} Hz, missed {missed / ticks:.3%}; "
           f"host steal {stolen:.1%}; tracking error p95 {p95 * 1e3:.2f} mm (without fuzz {p95_base * 1e3:.2f}), max {err * 1e3:.2f} mm; daemon RSS {rss[0][1]} -> {rss[-1][1]} KiB "
-          f"(+{growth} KiB after 10 s); heap in use +{inuse} KiB, Python blocks {blocks:+d} after 10 s")
+          f"(+{growth} KiB after 10 s); heap in use {inuse:+d} KiB, Python blocks {blocks:+d} after 10 s")
