@@ -433,7 +433,7 @@ def _modelled(s: CoreState, nav: Nav, cfg: CoreConfig, elapsed: float) -> tuple[
     return ref, plan
 
 
-def _reference(s: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, RefState, RefState]:
+def _reference(s: CoreState, inp: Inputs, cfg: CoreConfig, elapsed: float) -> tuple[CoreState, RefState, RefState]:
     """The law's reference (eqs 9-12), within the envelope, and the goal's plan -> (state, ref, plan)."""
     sp = inp.setpoint
     if s.source == "reference" and isinstance(sp, ReferenceSample):
@@ -441,7 +441,7 @@ def _reference(s: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, R
     else:
         if s.path is not None:
             s = _path_goal(s, inp.now)
-        ref, plan = _modelled(s, inp.nav, cfg, _elapsed(inp, cfg))  # type: ignore[arg-type]
+        ref, plan = _modelled(s, inp.nav, cfg, elapsed)  # type: ignore[arg-type]
     same = plan is ref
     ref = limit(ref, cfg.envelope)  # the law is never asked for more than the envelope
     return s, ref, (ref if same else plan)
@@ -458,12 +458,12 @@ def _blend(tau_c: Vec3, transfer_from: Vec3, k: float) -> Vec3:
 
 
 def _antiwindup(s: CoreState, inp: Inputs, cfg: CoreConfig, z3_dot: Vec3, alloc: Allocation, k: float,
-                ref: RefState, plan: RefState) -> tuple[CoreState, bool]:
+                ref: RefState, plan: RefState, elapsed: float) -> tuple[CoreState, bool]:
     """Anti-windup: z3 += dt z3' (eq 23, forward Euler; dt the tick's elapsed time) only while the law is delivered; saturated, the reference waits."""
     now = inp.now
     saturated = any(alloc.saturated)
     integrating = s.mode in modes.ARMED and (cfg.antiwindup == "none" or (k >= 1.0 and not saturated))  # the law delivered
-    z3 = integrate_z3(s.z3, z3_dot, _elapsed(inp, cfg)) if integrating else s.z3
+    z3 = integrate_z3(s.z3, z3_dot, elapsed) if integrating else s.z3
     run = s.saturated_run + 1 if saturated else 0
     if cfg.antiwindup == "freeze" and run >= cfg.condition_ticks and s.source == "goal" and s.mode in modes.ARMED:
         # the reference waits for the vehicle while the thrusters cannot follow it, so
@@ -482,7 +482,8 @@ def _antiwindup(s: CoreState, inp: Inputs, cfg: CoreConfig, z3_dot: Vec3, alloc:
 def _track(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list):
     """ACTIVE/HOLD: reference (eqs 9-12), law (eqs 19, 22-26), blend, allocation, anti-windup (eq 23) -> (state, tau_c, hdz, alloc, pwm, integrating)."""
     nav = inp.nav
-    s, ref, plan = _reference(s, inp, cfg)
+    elapsed = _elapsed(inp, cfg)  # once per tick: the reference and z3 integrate over the same time
+    s, ref, plan = _reference(s, inp, cfg, elapsed)
     # tau_c = tau_r + tau_i (eqs 19, 24-26), z3' (eq 23) and Hdz (eq 22) at the measured motion
     o = tracking_law(nav.eta, nav.nu, ref.pos, ref.vel, ref.acc, s.z3, cfg.law)  # type: ignore[union-attr]
     tau_c, hdz = o.tau_c, o.hdz
@@ -493,7 +494,7 @@ def _track(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list):
         s = _enter(replace(s, ref=ref), "fault", inp.now, nav, transitions)
         tau_c, hdz, demand = cfg.zero, 0.0, cfg.zero
     alloc, pwm = _deliver(cfg, demand)
-    s, integrating = _antiwindup(s, inp, cfg, o.z3_dot, alloc, k, ref, plan)
+    s, integrating = _antiwindup(s, inp, cfg, o.z3_dot, alloc, k, ref, plan, elapsed)
     return s, tau_c, hdz, alloc, pwm, integrating
 
 
