@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from service.envelope import Envelope
-from service.law import Gains
+from service.law import DRAG_AT, Gains
 from service.model import Damping, VesselModel
 from service.realtime import CPU_LATENCY_MAX_US, CPU_SETSIZE, POLICIES, RealtimeConfig
 
@@ -271,7 +271,7 @@ def _controller_from(path: Path, doc: Section, required: bool = False, n: int | 
 
     The gains have n entries (the vehicle's DOF); without a vehicle, n is K2's length."""
     ctl = doc.sub("controller")
-    gains = _gains(doc.sub("gains"), n)
+    gains = _gains(doc.sub("gains"), n, required)
     delay = ctl.number("nav_delay_s", 0.0, 1.0) if required or "nav_delay_s" in ctl.table else 0.0
     plant_gain = _plant_gain(ctl) if required or "plant_gain" in ctl.table else (1.0, 1.0)
     return ControllerConfig(rate_hz=ctl.number("rate_hz", 1.0, 100_000.0), gains=gains, path=path,
@@ -291,9 +291,11 @@ def _plant_gain(ctl: Section) -> tuple[float, float]:
     return lo, hi
 
 
-def _gains(g: Section, n: int | None = None) -> Gains:
-    """[gains]: n entries per diagonal gain, n x n Dd (n = 3 or 4; None: as K2 is long)."""
-    g.check_keys({"K2", "K3", "D2", "D3", "Dd"})
+def _gains(g: Section, n: int | None = None, required: bool = False) -> Gains:
+    """[gains]: n entries per diagonal gain, n x n Dd (n = 3 or 4; None: as K2 is long), drag_at.
+
+    drag_at is required in a daemon's file (`required`); a gains-only file without it has the paper's eq (19)."""
+    g.check_keys({"K2", "K3", "D2", "D3", "Dd", "drag_at"})
     if n is None:
         k2 = g.get("K2")
         n = 4 if isinstance(k2, list) and len(k2) == 4 else 3
@@ -305,6 +307,7 @@ def _gains(g: Section, n: int | None = None) -> Gains:
         D2=g.vector("D2", 0.0, lo_open=False, n=n),
         D3=g.vector("D3", 0.0, lo_open=False, n=n),
         Dd=dd.damping("linear", "speed", definite=True, n=n),  # eq (27) needs Dd > 0
+        drag_at=choice(g, "drag_at", DRAG_AT) if required or "drag_at" in g.table else "measured",
     )
 
 
@@ -324,7 +327,7 @@ def gains_with(base: Gains, changes: dict, where: str = "params") -> Gains:
         raise ConfigError(f"{where}: {', '.join(map(str, unknown))}: unknown gain (allowed: {', '.join(GAIN_KEYS)})")
     t = {**gains_as_table(base), **changes}
     table = {"K2": t["K2"], "K3": t["K3"], "D2": t["D2"], "D3": t["D3"],
-             "Dd": {"linear": t["Dd_linear"], "speed": t["Dd_speed"]}}
+             "Dd": {"linear": t["Dd_linear"], "speed": t["Dd_speed"]}, "drag_at": base.drag_at}  # not changed live
     return _gains(Section(Path(where), "gains", table), len(base.K2))
 
 

@@ -14,7 +14,8 @@ vt = M^-1 xt1 = nu - R^T eta*' (the body-frame velocity error):
     tau_c = C(M nu) nu + D(nu) nu - R^T K2 xt2 - (C(z1) + Dd(g1)) g1 - D3 K3 z3
             + M [ (R^T)' (eta*' - D2 K2 xt2) + R^T eta*'' - R^T D2 K2 R vt - K3 z3' ]
 
-The Dd(xt1) terms of (19) and (26) cancel exactly, so they are not computed.
+The Dd(xt1) terms of (19) and (26) cancel exactly, so they are not computed. With
+`Gains.drag_at = "reference"` the D(nu) nu above is D(nu*) nu*, nu* = J^T eta*' (docs/law.md).
 """
 
 from __future__ import annotations
@@ -41,8 +42,13 @@ class Gains:
     D2: np.ndarray  # >= 0: z2 damping
     D3: np.ndarray  # >= 0: integral damping
     Dd: Damping  # desired damping Dd(.), evaluated at the velocity M^-1 of its argument
+    # where eq (19)'s drag term D(x1) M^-1 x1 is evaluated: "measured" (the paper: the vehicle's nu) or "reference"
+    # (nu* = J^T eta*', feedforward): with a model that over-estimates the vehicle's drag, the measured form is a
+    # push along the vehicle's own velocity that outgrows Dd at speed (issue 22); at the reference it cannot (docs/law.md)
+    drag_at: str = "measured"
 
 
+DRAG_AT = ("measured", "reference")  # Gains.drag_at: where eq (19)'s D(nu) nu is evaluated
 Sparse = tuple[tuple[float, ...], tuple[tuple[int, int, float], ...]]  # (diagonal, off-diagonal (i, j, a_ij) non-zeros)
 
 
@@ -65,6 +71,7 @@ class LawParams:
     D2: tuple[float, ...]
     D3: tuple[float, ...]
     D2K2: tuple[float, ...]  # D2 K2, elementwise
+    drag_ref: bool = False  # True: eq (19)'s D(nu) nu at the reference's body velocity nu* (Gains.drag_at "reference")
 
 
 def _sparse(a: np.ndarray) -> Sparse:
@@ -86,10 +93,12 @@ def make_params(model: VesselModel, gains: Gains) -> LawParams:
     K2, K3, D2, D3 = (_vec(g) for g in (gains.K2, gains.K3, gains.D2, gains.D3))
     if any(len(g) != n for g in (K2, K3, D2, D3)) or gains.Dd.linear.shape != (n, n) or model.D.linear.shape != (n, n):
         raise ValueError(f"gains and damping must match the model's {n} DOF")
+    if gains.drag_at not in DRAG_AT:
+        raise ValueError(f"drag_at must be one of {', '.join(DRAG_AT)}, got {gains.drag_at!r}")
     return LawParams(
         n=n, M=_sparse(model.M), D_lin=_sparse(model.D.linear), D_spd=_sparse(model.D.speed),
         Dd_lin=_sparse(gains.Dd.linear), Dd_spd=_sparse(gains.Dd.speed),
-        K2=K2, K3=K3, D2=D2, D3=D3, D2K2=tuple(d * k for d, k in zip(D2, K2)),
+        K2=K2, K3=K3, D2=D2, D3=D3, D2K2=tuple(d * k for d, k in zip(D2, K2)), drag_ref=gains.drag_at == "reference",
     )
 
 
@@ -186,10 +195,10 @@ def tracking_law(eta, nu, ref_pos, ref_vel, ref_acc, z3, p: LawParams) -> LawOut
     g1 = list(map(_fadd, h, g3))
     zd = list(map(_fadd, map(_fmul, p.D3, h), w))
 
-    # z1 = M g1; C(M nu) nu, D(nu) nu (eqs 4, 5); C(z1) g1, Dd(g1) g1
+    # z1 = M g1; C(M nu) nu, D(nu) nu (eqs 4, 5; at nu* = nu - vt = J^T eta*' with drag_ref); C(z1) g1, Dd(g1) g1
     z1 = _mul(p.M, g1)
     cn = _coriolis(_mul(p.M, nu), nu, y)
-    dn = _damp(p.D_lin, p.D_spd, nu)
+    dn = _damp(p.D_lin, p.D_spd, list(map(_fsub, nu, vt)) if p.drag_ref else nu)
     cz = _coriolis(z1, g1, y)
     dd = _damp(p.Dd_lin, p.Dd_spd, g1)
 

@@ -30,6 +30,7 @@ def tracking_law_numpy(eta, nu, ref_pos, ref_vel, ref_acc, z3, model: VesselMode
 
     x1 = M @ nu  # (3)
     x1_ref = M @ RT @ ref_vel  # (9)
+    x1_drag = x1_ref if gains.drag_at == "reference" else x1  # where (19)'s D(x1) M^-1 x1 is evaluated (Gains.drag_at)
     x1_ref_dot = M @ RT_dot @ ref_vel + M @ RT @ ref_acc  # (10)
     xt1 = x1 - x1_ref  # (11)
     xt2 = eta - ref_pos  # (12)
@@ -40,7 +41,7 @@ def tracking_law_numpy(eta, nu, ref_pos, ref_vel, ref_acc, z3, model: VesselMode
         + x1_ref_dot
         - Dd(xt1) @ M_inv @ xt1
         - RT @ K2 @ xt2
-        + model.D.matrix(M_inv @ x1) @ M_inv @ x1
+        + model.D.matrix(M_inv @ x1_drag) @ M_inv @ x1_drag
     )  # (19)
 
     z2 = xt2  # (24)
