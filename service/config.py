@@ -74,6 +74,8 @@ class ControllerConfig:
     path: Path
     nav_delay_s: float = 0.0  # age of nav when the law uses it; the certificate covers it
     plant_gain: tuple[float, float] = (1.0, 1.0)  # delivered / commanded wrench, the range certified
+    drag_range: tuple[float, float] = (1.0, 1.0)  # the vehicle's drag / the file's D(nu), the range certified (at speed)
+    mass_range: tuple[float, float] = (1.0, 1.0)  # the vehicle's M / the file's, the range certified
 
 
 class Section:
@@ -250,7 +252,8 @@ def _check_thrust_rank(doc: Section, thrusters: tuple[Thruster, ...], dof: tuple
 
 _DAEMON_SECTIONS = {"controller", "gains", "watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh",
                     "realtime", "operator"}
-_CONTROLLER_KEYS = {"rate_hz", "name", "vehicle", "nav_rate_hz", "output", "clock", "nav_delay_s", "plant_gain"}
+_CONTROLLER_KEYS = {"rate_hz", "name", "vehicle", "nav_rate_hz", "output", "clock", "nav_delay_s", "plant_gain",
+                    "drag_range", "mass_range"}
 
 
 def load_controller(path: str | Path) -> ControllerConfig:
@@ -274,20 +277,22 @@ def _controller_from(path: Path, doc: Section, required: bool = False, n: int | 
     gains = _gains(doc.sub("gains"), n, required)
     delay = ctl.number("nav_delay_s", 0.0, 1.0) if required or "nav_delay_s" in ctl.table else 0.0
     plant_gain = _plant_gain(ctl) if required or "plant_gain" in ctl.table else (1.0, 1.0)
+    ranges = {key: _plant_gain(ctl, key) if required or key in ctl.table else (1.0, 1.0) for key in ("drag_range", "mass_range")}
     return ControllerConfig(rate_hz=ctl.number("rate_hz", 1.0, 100_000.0), gains=gains, path=path,
-                            nav_delay_s=delay, plant_gain=plant_gain)
+                            nav_delay_s=delay, plant_gain=plant_gain, **ranges)
 
 
-def _plant_gain(ctl: Section) -> tuple[float, float]:
-    """plant_gain = [lo, hi]: the delivered wrench is g times the commanded one, lo <= g <= hi."""
-    value = ctl.get("plant_gain")
+def _plant_gain(ctl: Section, key: str = "plant_gain") -> tuple[float, float]:
+    """plant_gain = [lo, hi]: the delivered wrench is g times the commanded one, lo <= g <= hi (drag_range and
+    mass_range alike: the vehicle's drag or mass over the file's)."""
+    value = ctl.get(key)
     ok = (isinstance(value, list) and len(value) == 2
           and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in value))
     if ok:
         lo, hi = float(value[0]), float(value[1])
         ok = 0.0 < lo <= 1.0 <= hi <= 10.0
     if not ok:
-        raise ctl.error("plant_gain", f"must be two numbers [lo, hi] with 0 < lo <= 1 <= hi <= 10, got {value!r}")
+        raise ctl.error(key, f"must be two numbers [lo, hi] with 0 < lo <= 1 <= hi <= 10, got {value!r}")
     return lo, hi
 
 
