@@ -4,6 +4,11 @@ The DOF come from the vehicle file: every vector (start, current, slow_amplitude
 wave_std) has one entry per DOF, heading last. A 4-DOF plant's [nav] also states the
 depth and heave-rate noise (`depth_std_m`, `heave_velocity_std_m_s`); a 3-DOF file must
 not (it has no heave).
+
+Optional [sim] keys (a file without them runs as before): `thrust_scale` (1.0: every thruster
+delivers that many times its commanded force), and, 4 DOF only, `surface` (false: water
+everywhere; true: the surface at D = 0 as ArduSub SITL's SIM_Submarine has it,
+plant_sim/dynamics.py `Surface`) with `hull_height_m` and `weight_in_air_n`, which it needs.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from plant_sim.disturbance import DisturbanceConfig
+from plant_sim.dynamics import Surface
 from service.config import Section, Vehicle, choice, ZenohConfig, load_vehicle, read_toml, realtime_section, zenoh_section
 from service.realtime import RealtimeConfig
 
@@ -46,6 +52,8 @@ class SimConfig:
     disturbance: DisturbanceConfig
     zenoh: ZenohConfig
     realtime: RealtimeConfig  # the step thread's scheduling (real time only; lockstep has no clock)
+    thrust_scale: float = 1.0  # delivered / commanded force of every thruster ([sim] thrust_scale)
+    surface: Surface | None = None  # the water's surface at D = 0 (4 DOF, [sim] surface = true), else none
 
 
 def load_sim(path: str | Path) -> SimConfig:
@@ -54,7 +62,7 @@ def load_sim(path: str | Path) -> SimConfig:
     doc.check_keys({"sim", "nav", "disturbance", "zenoh", "realtime"})
     s = doc.sub("sim")
     s.check_keys({"name", "vehicle", "step_hz", "command", "command_timeout_s", "thruster_tau_s", "mass_scale",
-                  "damping_scale", "seed", "start"})
+                  "damping_scale", "seed", "start", *OPTIONAL_SIM_KEYS})
     command = choice(s, "command", ("wrench", "thrusters"))
     seed = s.number("seed", 0, 2**31)
     if seed != int(seed):
@@ -66,6 +74,7 @@ def load_sim(path: str | Path) -> SimConfig:
     if not isinstance(s.get("start"), list) or len(s.get("start")) != ndof:
         raise s.error("start", f"must be {layout} for the {ndof}-DOF vehicle {vehicle.name}, got {s.get('start')!r}")
     start = s.array("start", (ndof,))
+    surface = _surface(s, vehicle)
     n = doc.sub("nav")
     nav_keys = {"rate_hz", "latency_s", "position_std_m", "heading_std_deg", "velocity_std_m_s", "yaw_rate_std_deg_s"}
     heave_keys = {"depth_std_m", "heave_velocity_std_m_s"}
@@ -122,4 +131,32 @@ def load_sim(path: str | Path) -> SimConfig:
         ),
         zenoh=zenoh_section(path, doc.get("zenoh")),
         realtime=realtime_section(path, doc),
+        thrust_scale=s.number("thrust_scale", *THRUST_SCALE_RANGE) if "thrust_scale" in s.table else 1.0,
+        surface=surface,
     )
+
+
+OPTIONAL_SIM_KEYS = ("thrust_scale", "surface", "hull_height_m", "weight_in_air_n")
+# a thrust curve off by this much either way is a test of robustness, not a vehicle file (issue 22 flies 0.5x-4x)
+THRUST_SCALE_RANGE = (0.1, 10.0)
+HULL_HEIGHT_RANGE_M = (0.0, 10.0)  # open below: a hull has a height
+WEIGHT_IN_AIR_RANGE_N = (0.0, 1e6)  # open below: out of the water the vehicle falls
+
+
+def _surface(s: Section, vehicle: Vehicle) -> Surface | None:
+    """[sim] surface (default false) and, with it, hull_height_m and weight_in_air_n: both needed by a surface,
+    validated when present either way (so a file can keep them and turn the surface off)."""
+    value = s.table.get("surface", False)
+    if not isinstance(value, bool):
+        raise s.error("surface", f"must be true or false, got {value!r}")
+    if value and vehicle.n != 4:
+        raise s.error("surface", f"only for a 4-DOF vehicle: the surface acts along D ({vehicle.name} has "
+                      f"{', '.join(vehicle.dof)})")
+    got = {}
+    for key, (lo, hi), what in (("hull_height_m", HULL_HEIGHT_RANGE_M, "the hull's height, m"),
+                                ("weight_in_air_n", WEIGHT_IN_AIR_RANGE_N, "the vehicle's weight out of the water, N")):
+        if key in s.table:
+            got[key] = s.number(key, lo, hi, lo_open=True)
+        elif value:
+            raise s.error(key, f"missing: surface = true needs it ({what}, in ({lo:g}, {hi:g}])")
+    return Surface(height_m=got["hull_height_m"], weight_n=got["weight_in_air_n"]) if value else None

@@ -7,7 +7,8 @@ but coded from the mass-matrix entries directly, with its own inverse, so a bug 
 controller's model cannot hide itself in simulation. State x = (eta, nu) of length 2n,
 heading last in each: (N, E, psi, u, v, r) or (N, E, D, psi, u, v, w, r). In 4 DOF the
 vehicle is level (roll, pitch passively stable), so the earth D axis is the body heave
-axis and the net buoyancy (weight - buoyancy, positive down) is a constant force along it.
+axis and the net buoyancy (weight - buoyancy, positive down) is a force along it: constant,
+or, with a `Surface`, fading out near D = 0 as ArduSub SITL's vehicle has it.
 Plain floats: this runs four times per plant step, at 1 kHz.
 """
 
@@ -20,15 +21,57 @@ from service.config import Vehicle
 
 
 @dataclass(frozen=True)
+class Surface:
+    """The water's surface at D = 0 as ArduSub SITL models it (libraries/SITL/SIM_Submarine.cpp,
+    Submarine::calculate_buoyancy_acceleration, 2025-07-21), in forces on the plant's body.
+
+    SIM_Submarine measures `below_water_level = D - height / 2` and gives a buoyancy acceleration
+    of 0 above the water (below_water_level < 0: the vehicle falls at g), g + B / mass fully below
+    (below_water_level > height / 2, i.e. D > height), and g + B (below_water_level / height) / mass
+    between: so the net force along D is the weight out of the water, the full net buoyancy below
+    D = height, and net_buoyancy * below_water_level / height in between (0 at D = height / 2,
+    half of it at D = height, then a step to all of it). A buoyant vehicle floats at D = height / 2
+    (0.127 m for SITL's 0.254 m) and cannot rise above it: the first millimetre out of the water
+    brings its whole weight back. Not a physical hull (the buoyancy of a real one grows with the
+    submerged volume from D = -height / 2); it is what the firmware's simulation does."""
+
+    height_m: float  # m: hull height (SIM_Submarine frame_property.height)
+    weight_n: float  # N, down: the weight, all that is left once the vehicle is out of the water
+
+
+@dataclass(frozen=True)
 class PlantParams:
-    """Mass matrix and its inverse, damping, row-major floats (n x n); net buoyancy."""
+    """Mass matrix and its inverse, damping, row-major floats (n x n); net buoyancy and the surface."""
 
     m: tuple[float, ...]  # M, n*n
     m_inv: tuple[float, ...]  # M^-1, n*n
     d_lin: tuple[float, ...]  # n*n
     d_spd: tuple[float, ...]  # n*n: D[i][i] += d_spd[i][j] |nu_j|
     n: int = 3  # DOF: 3 (surge, sway, yaw) or 4 (surge, sway, heave, yaw)
-    buoyancy: float = 0.0  # N, weight - buoyancy along earth D (4 DOF only; down positive)
+    buoyancy: float = 0.0  # N, weight - buoyancy along earth D (4 DOF only; down positive), fully submerged
+    surface: Surface | None = None  # None: water everywhere (the buoyancy constant, D may go negative)
+
+
+def heave_static_force(depth: float, pp: PlantParams) -> float:
+    """Weight - buoyancy along D (N, down positive) at depth D (m): the net buoyancy, or with a
+    surface SIM_Submarine's fade (`Surface`)."""
+    s = pp.surface
+    if s is None:
+        return pp.buoyancy
+    below = depth - 0.5 * s.height_m  # SIM_Submarine's below_water_level
+    if below < 0.0:
+        return s.weight_n  # out of the water: no buoyancy, the weight alone
+    if below > 0.5 * s.height_m:
+        return pp.buoyancy
+    return pp.buoyancy * below / s.height_m
+
+
+def floating_depth(pp: PlantParams) -> float | None:
+    """D (m) at which a buoyant vehicle with a surface rests with no thrust: height / 2; None without a
+    surface or for a vehicle that sinks."""
+    if pp.surface is None or pp.buoyancy >= 0.0:
+        return None
+    return 0.5 * pp.surface.height_m
 
 
 def _inverse3(a: tuple[float, ...]) -> tuple[float, ...]:
@@ -68,10 +111,14 @@ def _inverse(a: tuple[float, ...], n: int) -> tuple[float, ...]:
     return tuple(rows[i][n + j] for i in range(n) for j in range(n))
 
 
-def plant_params(vehicle: Vehicle, mass_scale: float = 1.0, damping_scale: float = 1.0) -> PlantParams:
+def plant_params(vehicle: Vehicle, mass_scale: float = 1.0, damping_scale: float = 1.0,
+                 surface: Surface | None = None) -> PlantParams:
     """Plant parameters from a vehicle file; the scales make a deliberate model mismatch.
 
-    The net buoyancy is not scaled: it is a weighed fact of the vehicle, not a model."""
+    The net buoyancy and the surface's weight are not scaled: they are weighed facts of the
+    vehicle, not a model. A surface needs a 4-DOF vehicle (it acts along D)."""
+    if surface is not None and vehicle.n != 4:
+        raise ValueError(f"{vehicle.path}: a surface acts along D: the vehicle has no heave ({vehicle.n} DOF)")
     n = vehicle.n
     if vehicle.model.M.shape != (n, n):
         raise ValueError(f"{vehicle.path}: M is {vehicle.model.M.shape}, the vehicle has {n} DOF")
@@ -83,6 +130,7 @@ def plant_params(vehicle: Vehicle, mass_scale: float = 1.0, damping_scale: float
         d_spd=tuple(float(x) * damping_scale for x in vehicle.model.D.speed.ravel()),
         n=n,
         buoyancy=float(vehicle.net_buoyancy_n) if n == 4 else 0.0,
+        surface=surface,
     )
 
 
@@ -91,7 +139,8 @@ def derivatives(x, tau, f_earth, pp: PlantParams):
 
     f_earth = (F_N, F_E, M_z), or (F_N, F_E, F_D, M_z) in 4 DOF, is, e.g., what a constant
     current exerts: its N, E part is turned into the body frame at the current heading; its
-    D part (and the net buoyancy) acts along body heave, the vehicle being level.
+    D part (and the net buoyancy, `heave_static_force`) acts along body heave, the vehicle
+    being level.
     """
     if pp.n == 4:
         return _derivatives4(x, tau, f_earth, pp)
@@ -138,7 +187,7 @@ def _derivatives4(x, tau, f_earth, pp: PlantParams):
     au, av, aw, ar = abs(u), abs(v), abs(w), abs(r)
     f0 = tau[0] + c * f_earth[0] + s * f_earth[1]
     f1 = tau[1] - s * f_earth[0] + c * f_earth[1]
-    f2 = tau[2] + f_earth[2] + pp.buoyancy
+    f2 = tau[2] + f_earth[2] + (pp.buoyancy if pp.surface is None else heave_static_force(x[2], pp))
     f3 = tau[3] + f_earth[3]
     f0 -= -sway_momentum * r + l[0] * u + l[1] * v + l[2] * w + l[3] * r + (k[0] * au + k[1] * av + k[2] * aw + k[3] * ar) * u
     f1 -= surge_momentum * r + l[4] * u + l[5] * v + l[6] * w + l[7] * r + (k[4] * au + k[5] * av + k[6] * aw + k[7] * ar) * v

@@ -18,7 +18,9 @@ measurement of the state `latency_s` earlier (whole steps), its truth the state 
 DOF from the vehicle file: nav, truth and the applied wrench carry n-vectors (3, or 4 with
 depth D and heave rate w, heading last); the state x of the status (and of the ArduSub
 face's `state_fn`) is (eta, nu), 2n long. A 4-DOF plant sinks or rises under its net
-buoyancy when no thrust holds it.
+buoyancy when no thrust holds it; with `[sim] surface = true` a buoyant one floats at the
+surface as ArduSub SITL's vehicle does (plant_sim/dynamics.py `Surface`). `[sim] thrust_scale`
+scales every thruster's delivered force, behind the face too.
 """
 
 from __future__ import annotations
@@ -80,9 +82,10 @@ class Plant:
         self.t_end = 0.0  # lockstep: run until this simulated time (paused at start)
         self.exchanges = 0
         self.keys = bus.Keys(cfg.name)
-        self.pp = plant_params(cfg.vehicle, cfg.mass_scale, cfg.damping_scale)
+        self.pp = plant_params(cfg.vehicle, cfg.mass_scale, cfg.damping_scale, cfg.surface)
         self.n = cfg.vehicle.n
-        self.tm = thruster_model(cfg.vehicle.thrusters, cfg.thruster_tau_s, self.n)
+        # thrust_scale acts in the thrusters' lag, after every command path (wrench, normalised, the face's motors)
+        self.tm = thruster_model(cfg.vehicle.thrusters, cfg.thruster_tau_s, self.n, cfg.thrust_scale)
         self.rng = random.Random(cfg.seed)
         self.state = initial(cfg.start, len(cfg.vehicle.thrusters))
         self.dt = 1.0 / cfg.step_hz
@@ -299,8 +302,10 @@ class Plant:
             starter = asyncio.create_task(self._start_lockstep())
         else:
             self.loop.start()
-        log.info("plant %s running %s at %g Hz, nav at %g Hz, commands from %s", self.cfg.name,
-                 "in lockstep" if self.lockstep else "in real time", self.cfg.step_hz, self.cfg.nav.rate_hz, self.cfg.command)
+        log.info("plant %s running %s at %g Hz, nav at %g Hz, commands from %s%s%s", self.cfg.name,
+                 "in lockstep" if self.lockstep else "in real time", self.cfg.step_hz, self.cfg.nav.rate_hz, self.cfg.command,
+                 f", thrust x{self.cfg.thrust_scale:g}" if self.cfg.thrust_scale != 1.0 else "",
+                 f", a surface at D = 0 (hull {self.cfg.surface.height_m:g} m)" if self.cfg.surface else "")
         last_report = time.monotonic()
         while not stop.is_set():
             try:

@@ -6,6 +6,10 @@ matrix B is the plant's own too. Wrenches have one entry per DOF, heading last: 
 or, in 4 DOF, (X, Y, Z, N) with Z the body heave force, down positive; a vertical thruster
 pushes along body z (down for a positive force) at (x, y), so on a level vehicle it gives
 no yaw moment (its roll and pitch moments are not modelled: the vehicle is held level).
+`gain` ([sim] thrust_scale) makes the thrusters differ from the vehicle file's: each delivers
+gain times the force it is commanded (targets are in the file's newtons, clipped to the file's
+limits; a 2x thruster then gives up to twice them), the mismatch a thrust curve that is not the
+file's makes, whichever command drives them (wrench, normalised, or the ArduSub face's motors).
 Pure functions.
 """
 
@@ -26,6 +30,7 @@ class ThrusterModel:
     f_max: tuple[float, ...]
     f_min: tuple[float, ...]  # negative
     tau_s: float  # first-order time constant of each thruster
+    gain: float = 1.0  # delivered force / commanded force (thrust_scale): 1 for the file's thrusters
 
 
 def _column(t: Thruster, n: int) -> tuple[float, ...]:
@@ -39,10 +44,12 @@ def _column(t: Thruster, n: int) -> tuple[float, ...]:
     return (c, s, yaw) if n == 3 else (c, s, 0.0, yaw)
 
 
-def thruster_model(thrusters: tuple[Thruster, ...], tau_s: float, n: int = 3) -> ThrusterModel:
-    """The thrusters of a vehicle of n DOF (3 or 4); n is the vehicle's (`Vehicle.n`)."""
+def thruster_model(thrusters: tuple[Thruster, ...], tau_s: float, n: int = 3, gain: float = 1.0) -> ThrusterModel:
+    """The thrusters of a vehicle of n DOF (3 or 4); n is the vehicle's (`Vehicle.n`); gain: thrust_scale."""
     if n not in (3, 4):
         raise ValueError(f"the plant has 3 or 4 DOF, got {n}")
+    if not (math.isfinite(gain) and gain > 0.0):
+        raise ValueError(f"thrust gain must be a finite number > 0, got {gain!r}")
     B = np.array([_column(t, n) for t in thrusters]).T
     spread, *_ = np.linalg.lstsq(B, np.eye(n), rcond=None)  # m x n
     return ThrusterModel(
@@ -51,6 +58,7 @@ def thruster_model(thrusters: tuple[Thruster, ...], tau_s: float, n: int = 3) ->
         f_max=tuple(t.max_forward_n for t in thrusters),
         f_min=tuple(-t.max_reverse_n for t in thrusters),
         tau_s=tau_s,
+        gain=float(gain),
     )
 
 
@@ -72,8 +80,11 @@ SETTLED_N = 1e-6
 
 
 def lag(m: ThrusterModel, forces, targets, dt: float) -> tuple[float, ...]:
-    """One step of the first-order lag f' = (target - f) / tau_s (exact for a held target)."""
+    """One step of the first-order lag f' = (gain target - f) / tau_s (exact for a held target): the forces the
+    thrusters deliver, gain times those commanded."""
     a = 1.0 - math.exp(-dt / m.tau_s) if m.tau_s > 0.0 else 1.0
+    if m.gain != 1.0:
+        targets = tuple(m.gain * t for t in targets)
     # within 1 uN of the target it is the target: a decay to zero ends at zero, not in denormals
     return tuple(t if abs(t - f) * (1.0 - a) < SETTLED_N else f + a * (t - f) for f, t in zip(forces, targets))
 
