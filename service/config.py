@@ -251,7 +251,7 @@ def _check_thrust_rank(doc: Section, thrusters: tuple[Thruster, ...], dof: tuple
 
 
 _DAEMON_SECTIONS = {"controller", "gains", "watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh",
-                    "realtime", "operator"}
+                    "realtime", "operator", "runaway"}
 _CONTROLLER_KEYS = {"rate_hz", "name", "vehicle", "nav_rate_hz", "output", "clock", "nav_delay_s", "plant_gain",
                     "drag_range", "mass_range"}
 
@@ -366,6 +366,22 @@ OPERATOR_ON_LOSS = ("continue", "hold", "surface")
 
 
 @dataclass(frozen=True)
+class RunawayConfig:
+    """[runaway]: the last line of defence, independent of the certificate (issue 22). While ACTIVE or HOLD, any of
+    these -> FAILSAFE "runaway: ...", latched until an operator's arm, with `action` as the safe output."""
+
+    speed_factor: float  # the vehicle faster than the envelope's v_max (heave_v_max, r_max) times this ...
+    speed_s: float  # ... for this long, s
+    away_m: float  # farther from the goal (from the reference, when streamed) than its least since it was set by this ...
+    away_s: float  # ... for this long, s
+    saturated_s: float  # saturated without a break this long, s (0: not watched)
+    action: str  # "neutral" | "hold" (ArduSub ALT_HOLD, via the bridge) | "surface" (ArduSub SURFACE, via the bridge)
+
+
+RUNAWAY_ACTIONS = ("neutral", "hold", "surface")
+
+
+@dataclass(frozen=True)
 class ReferenceModelConfig:
     omega: float
     zeta: float
@@ -382,7 +398,9 @@ class AllocationConfig:
     mode: str  # "direction" | "priority"
     priority: tuple[str, ...]
     antiwindup: str  # "freeze" | "none"
-    condition_after_s: float  # saturated this long before the reference waits for the vehicle
+    condition_after_s: float  # saturated this long before the governor slows the reference
+    slow_down_s: float  # saturated, the governor takes the reference's speed limits from full to zero in this, s
+    speed_up_s: float  # not saturated, it gives them back over this, s
 
 
 @dataclass(frozen=True)
@@ -419,6 +437,7 @@ class DaemonConfig:
     zenoh: ZenohConfig
     realtime: RealtimeConfig
     operator: OperatorConfig
+    runaway: RunawayConfig
 
 
 def choice(sec: Section, key: str, allowed: tuple[str, ...]) -> str:
@@ -545,7 +564,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     doc.check_keys(_DAEMON_SECTIONS)
     ctl_sec = doc.sub("controller")
     ctl_sec.check_keys(_CONTROLLER_KEYS)
-    for section in ("watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh", "operator"):
+    for section in ("watchdog", "reference_model", "envelope", "allocation", "rc", "status", "zenoh", "operator", "runaway"):
         doc.get(section)
     vehicle_file = (path.parent / ctl_sec.string("vehicle")).resolve()
     vehicle = load_vehicle(vehicle_file)
@@ -588,14 +607,16 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     )
     envelope = _envelope(doc.sub("envelope"), refm, r, four)
     a = doc.sub("allocation")
-    a.check_keys({"mode", "priority", "antiwindup", "condition_after_s"})
+    a.check_keys({"mode", "priority", "antiwindup", "condition_after_s", "slow_down_s", "speed_up_s"})
     priority = a.get("priority")
     if (not isinstance(priority, list) or not all(isinstance(d, str) for d in priority)
             or sorted(priority) != sorted(vehicle.dof)):
         raise a.error("priority", f"must order the vehicle's DOF {', '.join(vehicle.dof)}, each once, got {priority!r}")
     alloc = AllocationConfig(mode=choice(a, "mode", ("direction", "priority")), priority=tuple(priority),
                              antiwindup=choice(a, "antiwindup", ("freeze", "none")),
-                             condition_after_s=a.number("condition_after_s", 0.0, 10.0))
+                             condition_after_s=a.number("condition_after_s", 0.0, 10.0),
+                             slow_down_s=a.number("slow_down_s", 0.0, 60.0, lo_open=True),
+                             speed_up_s=a.number("speed_up_s", 0.0, 60.0, lo_open=True))
     rc = doc.sub("rc")
     rc.check_keys({"frame", "motor_dead_zone_us", "thrust_scale", "reverse"})
     rev = rc.get("reverse")
@@ -625,6 +646,14 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     if operator.on_loss == "surface" and "heave" not in vehicle.dof:
         raise op.error("on_loss", f"\"surface\" needs a vehicle with heave; {vehicle_file} has {', '.join(vehicle.dof)} "
                        "(use continue or hold)")
+    ra = doc.sub("runaway")
+    ra.check_keys({"speed_factor", "speed_s", "away_m", "away_s", "saturated_s", "action"})
+    runaway = RunawayConfig(speed_factor=ra.number("speed_factor", 1.0, 10.0), speed_s=ra.number("speed_s", 0.0, 60.0),
+                            away_m=ra.number("away_m", 0.0, 1000.0, lo_open=True), away_s=ra.number("away_s", 0.0, 60.0),
+                            saturated_s=ra.number("saturated_s", 0.0, 600.0), action=choice(ra, "action", RUNAWAY_ACTIONS))
+    if runaway.action != "neutral" and ctl_sec.get("output") != "rc":
+        raise ra.error("action", f"{runaway.action!r} is an ArduSub mode the MAVLink bridge sets: it needs output = \"rc\" "
+                       "(with thruster output the safe action is neutral)")
     if ctl_sec.get("output") == "rc":
         from service.rc_map import make_rc_map
 
@@ -651,4 +680,5 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         zenoh=zenoh_section(path, doc.get("zenoh")),
         realtime=realtime_section(path, doc),
         operator=operator,
+        runaway=runaway,
     )

@@ -9,6 +9,9 @@ directly. `tick` runs these phases, in order (each a function below):
    FAILSAFE; all well again for recovery_s -> HOLD);
 4. `_take_setpoint`: a new goal, path or external reference becomes what is tracked;
 5. `_guidance`: a streamed reference gone stale -> HOLD, fresh again -> ACTIVE;
+   `_operator`: without the shore, [operator] on_loss;
+   `_runaway`: the runaway monitor, the last line of defence (too fast, going away from the goal, or saturated
+   too long -> FAILSAFE "runaway: ...", latched until an operator's arm; [runaway]);
 6. in ACTIVE/HOLD, `_track`:
    `_reference` (eqs 9-12's eta*, eta*', eta*'': the reference model towards the goal or the
    hold pose, or the newest external sample extrapolated to now; kept within the envelope),
@@ -16,8 +19,11 @@ directly. `tick` runs these phases, in order (each a function below):
    transition), `_deliver` (allocation with saturation, service/allocation.py, and RC PWM),
    `_antiwindup` ("freeze": z3 integrates (eq 23, forward Euler, as certified) only while the
    loop delivers what the law asks; it is frozen while saturated, while blending after a
-   transition, and outside ACTIVE/HOLD. While saturated, the reference model's state is
-   also set to the measured motion, so the reference does not run away from the vehicle);
+   transition, and outside ACTIVE/HOLD. While saturated, a governor lowers the reference
+   model's speed limits towards zero, so the reference slows down and waits on its way to
+   the goal, and it is taken to the vehicle only where the vehicle is not moving away from
+   the goal: a vehicle pushed off is taken up where it stops, one running away is braked,
+   never followed);
    otherwise `_idle_output`: zero or FAILSAFE's held command, neutral RC sticks.
 z3 on transitions: reset to zero on arming from STANDBY; kept (frozen) through FAILSAFE,
 so the disturbance estimate is still there when the vehicle recovers into HOLD.
@@ -31,7 +37,7 @@ from dataclasses import dataclass
 from service import modes
 from service.allocation import Allocation, Allocator, allocate
 from service.bus import Goal, Nav, Path, ReferenceSample, VehicleState
-from service.config import OperatorConfig, WatchdogConfig
+from service.config import OperatorConfig, RunawayConfig, WatchdogConfig
 from service.envelope import Envelope, limit
 from service.law import LawParams, integrate_z3, tracking_law, wrap_angle
 from service.rc_map import RcMap, make_rc_map, map_wrench, neutral
@@ -58,12 +64,15 @@ class CoreConfig:
     refm: RefModelParams
     watchdog: WatchdogConfig
     antiwindup: str  # "freeze" | "none"
-    condition_ticks: int  # saturated this many ticks in a row before the reference waits for the vehicle
+    condition_ticks: int  # saturated this many ticks in a row before the governor slows the reference
     rc: RcMap | None  # None: no RC output
     envelope: Envelope  # the reference handed to the law is kept within its limits
     min_nav_rate_hz: float  # the stability certificate's minimum; a slower nav stream -> FAILSAFE
     zero: Vec3 = ZERO  # n zeros, n the vehicle's DOF
     operator: OperatorConfig = OperatorConfig(0.0, "continue", 1.0)  # the daemon's is its file's; a hand-built one: not watched
+    runaway: RunawayConfig | None = None  # the runaway monitor ([runaway]); None: not watched (a hand-built config)
+    slow_down_s: float = 1.0  # s: saturated, the governor takes the reference's speed limits from full to zero in this
+    speed_up_s: float = 2.0  # s: not saturated, it gives them back over this
 
     @property
     def n(self) -> int:
@@ -124,6 +133,14 @@ class CoreState:
     vehicle_latched: bool = False  # ... and only an explicit arm ends it (another pilot, a disarm not asked for)
     vehicle_bad_t: float = -math.inf  # the last tick the vehicle was not ours to command
     operator_lost: bool = False  # [operator] on_loss applied for this absence of the shore (once per absence)
+    ref_scale: float = 1.0  # the governor: the reference's speed limits times this (1 free, 0 waiting), saturation lowers it
+    saturated_t0: float = math.inf  # when the current run of saturated ticks began
+    runaway: bool = False  # in FAILSAFE because the runaway monitor tripped: only an operator's arm ends it
+    safe_action: str | None = None  # the runaway's [runaway] action while in that FAILSAFE (the bridge acts on it)
+    away_goal: tuple | None = None  # what away_min is measured to: the goal, or "reference" for streamed references
+    away_min: float = math.inf  # the least distance to it since it was set, m
+    away_t0: float = math.inf  # since when the vehicle has been away_m beyond away_min
+    fast_t0: float = math.inf  # since when it has been faster than the runaway's speed limits
 
 
 @dataclass(frozen=True)
@@ -169,26 +186,37 @@ def _measured(nav: Nav) -> RefState:
     return RefState(nav.eta, (c * u - sn * v, sn * u + c * v, *nav.nu[2:]), (0.0,) * len(nav.nu))
 
 
-def _conditioned(nav: Nav, goal, p: RefModelParams) -> RefState:
-    """The reference the law gets while the thrusters are saturated: at the measured pose, at
-    rest except for the part of the measured motion that goes towards the goal (within the
-    reference model's limits). Never the vehicle's motion away from the goal: a vehicle
-    spinning or pushed off track is braked, not followed."""
-    psi = nav.eta[-1]
+def _replanned(nav: Nav, ref: RefState, goal, p: RefModelParams, scale: float) -> RefState:
+    """The reference while the thrusters saturate: for each of the horizontal position, the depth and the heading, the
+    vehicle's own (at rest but for its motion towards the goal, within the reference model's limits times the
+    governor's scale) while the vehicle is not moving away from the goal in it; the reference model's otherwise.
+
+    So a vehicle pushed off its goal is taken up where it is once it stops (no lurch back at full thrust), and a vehicle
+    moving away from its goal, pushed or running away, is braked and never followed (issue 22: a reference put at the
+    vehicle whatever its motion followed it 254 m past the goal)."""
+    eta, nu = nav.eta, nav.nu
+    psi = eta[-1]
     c, sn = math.cos(psi), math.sin(psi)
-    u, v, r = nav.nu[0], nav.nu[1], nav.nu[-1]
-    vn, ve = c * u - sn * v, sn * u + c * v
-    dn, de = goal[0] - nav.eta[0], goal[1] - nav.eta[1]
+    vn, ve = c * nu[0] - sn * nu[1], sn * nu[0] + c * nu[1]
+    dn, de = goal[0] - eta[0], goal[1] - eta[1]
     d = math.hypot(dn, de)
-    along = 0.0 if d < 1e-9 else min(max((vn * dn + ve * de) / d, 0.0), p.v_max)
-    vel_n, vel_e = (0.0, 0.0) if d < 1e-9 else (along * dn / d, along * de / d)
-    e = wrap_angle(goal[-1] - psi)
-    rr = max(-p.r_max, min(p.r_max, r)) if r * e > 0.0 else 0.0
-    if len(nav.eta) == 3:
-        return RefState(nav.eta, (vel_n, vel_e, rr), ZERO)
-    w = nav.nu[2]  # level vehicle: body heave rate = D'
-    ww = max(-p.heave_v_max, min(p.heave_v_max, w)) if w * (goal[2] - nav.eta[2]) > 0.0 else 0.0
-    return RefState(nav.eta, (vel_n, vel_e, ww, rr), (0.0, 0.0, 0.0, 0.0))
+    towards = vn * dn + ve * de  # > 0: the horizontal motion goes towards the goal
+    pos, vel, acc = list(ref.pos), list(ref.vel), list(ref.acc)
+    if towards >= 0.0 or d < 1e-9:
+        along = 0.0 if d < 1e-9 else min(towards / d, p.v_max * scale)
+        pos[0], pos[1] = eta[0], eta[1]
+        vel[0], vel[1] = (0.0, 0.0) if d < 1e-9 else (along * dn / d, along * de / d)
+        acc[0] = acc[1] = 0.0
+    e, r = wrap_angle(goal[-1] - psi), nu[-1]
+    if r * e >= 0.0:
+        lim = p.r_max * scale
+        pos[-1], vel[-1], acc[-1] = psi, (max(-lim, min(lim, r)) if r * e > 0.0 else 0.0), 0.0
+    if len(eta) == 4:
+        w, ed = nu[2], goal[2] - eta[2]  # level vehicle: body heave rate = D'
+        if w * ed >= 0.0:
+            lim = p.heave_v_max * scale  # type: ignore[operator]
+            pos[2], vel[2], acc[2] = eta[2], (max(-lim, min(lim, w)) if w * ed > 0.0 else 0.0), 0.0
+    return RefState(tuple(pos), tuple(vel), tuple(acc))
 
 
 def _vehicle_fault(s: CoreState, v: VehicleState | None, now: float, grace_s: float) -> str | None:
@@ -204,11 +232,6 @@ def _vehicle_fault(s: CoreState, v: VehicleState | None, now: float, grace_s: fl
 def pose_error(eta, ref) -> list[float]:
     """eta - ref, [N, E, (D,) psi], the heading (last) wrapped."""
     return [*(x - y for x, y in zip(eta[:-1], ref[:-1])), wrap_angle(eta[-1] - ref[-1])]
-
-
-def _close(a: RefState, b: RefState) -> bool:
-    """Two references within 1 mm (mrad) and 1 mm/s (mrad/s) of each other."""
-    return all(abs(e) < 1e-3 for e in pose_error(a.pos, b.pos)) and all(abs(x - y) < 1e-3 for x, y in zip(a.vel, b.vel))
 
 
 def _enter(state: CoreState, event: str, now: float, nav: Nav | None, transitions: list, why: str | None = None) -> CoreState:
@@ -227,13 +250,15 @@ def _enter(state: CoreState, event: str, now: float, nav: Nav | None, transition
         # model brings it back to rest at the pose held.
         ref = s.ref if (s.ref is not None and state.mode == modes.ACTIVE) else _measured(nav)
         s = replace(s, ref=ref, plan=ref, goal=pose, goal_speed=None, source="goal", path=None,
-                    hold_after_guidance_loss=(event == "guidance_lost"), vehicle_fault=False, vehicle_latched=False)
-        if state.mode == modes.STANDBY:
+                    hold_after_guidance_loss=(event == "guidance_lost"), vehicle_fault=False, vehicle_latched=False,
+                    runaway=False, safe_action=None, ref_scale=1.0)
+        if state.mode == modes.STANDBY or event == "reset":  # a fresh start: after a runaway z3 is not trusted
             s = replace(s, z3=(0.0,) * len(state.z3))
-        if event in ("arm", "rearm"):
+        if event in ("arm", "rearm", "reset"):
             s = replace(s, armed_t=now)
     elif new == modes.STANDBY:
-        s = replace(s, z3=(0.0,) * len(state.z3), ref=None, plan=None, goal=None, vehicle_fault=False, vehicle_latched=False)
+        s = replace(s, z3=(0.0,) * len(state.z3), ref=None, plan=None, goal=None, vehicle_fault=False, vehicle_latched=False,
+                    runaway=False, safe_action=None)
     elif new == modes.FAILSAFE:
         s = replace(s, failsafe_t0=now, failsafe_tau=state.last_tau, vehicle_fault=(event == "vehicle"))
     return s
@@ -292,7 +317,12 @@ def _requests(s: CoreState, inp: Inputs, cfg: CoreConfig, nav_fresh: bool, nav_o
             continue
         hard = inp.vehicle is not None and (not inp.vehicle.alive or inp.vehicle.other_pilot)  # not cured by arming
         if cmd == "arm" and s.mode == modes.FAILSAFE:
-            if s.vehicle_fault and nav_ok and not hard:
+            if s.runaway and nav_ok and not hard:
+                # the operator takes it back: HOLD where it is now, z3 from zero
+                before = s.mode
+                s = _enter(s, "reset", now, inp.nav, transitions)
+                replies.append((rid, True, f"{before} -> {s.mode}"))
+            elif s.vehicle_fault and nav_ok and not hard:
                 # the bridge re-armed the vehicle before this request reached the tick; z3 was kept frozen
                 before = s.mode
                 s = _enter(s, "rearm", now, inp.nav, transitions)
@@ -323,9 +353,15 @@ def _supervise(s: CoreState, inp: Inputs, w: WatchdogConfig, nav_fresh: bool, na
         elif vfault is not None:
             s = _enter(s, "vehicle", now, inp.nav, transitions, why=vfault)
             s = replace(s, vehicle_latched=inp.vehicle.latching())  # type: ignore[union-attr]
-    elif s.mode == modes.FAILSAFE and nav_ok and s.overruns.run == 0 and vfault is None and not s.vehicle_latched:
-        if min(inp.nav_fresh.fresh_for(now, w.nav_timeout_s), now - s.nav_slow_t, now - s.vehicle_bad_t) >= w.recovery_s:
+    elif s.mode == modes.FAILSAFE and nav_ok and s.overruns.run == 0 and not s.runaway and not s.vehicle_latched:
+        nav_back = min(inp.nav_fresh.fresh_for(now, w.nav_timeout_s), now - s.nav_slow_t) >= w.recovery_s
+        if vfault is None and nav_back and now - s.vehicle_bad_t >= w.recovery_s:
             s = _enter(s, "recovered", now, inp.nav, transitions)
+        elif vfault is not None and nav_back and not s.vehicle_fault:
+            # nav is back but the vehicle is not ours (e.g. disarmed by a reboot while nav was lost): the fault is now
+            # the vehicle's, so an operator's arm re-arms it (the "rearm" path) instead of waiting for nav forever
+            transitions.append(modes.Transition(s.mode, s.mode, "vehicle", vfault, now))
+            s = replace(s, reason=vfault, vehicle_fault=True, vehicle_latched=inp.vehicle.latching())  # type: ignore[union-attr]
     return s
 
 
@@ -382,6 +418,58 @@ def _operator(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> 
     return s
 
 
+def _distance(eta, target) -> float:
+    """The distance (m) between two poses' positions: N, E and, in 4 DOF, D (heading not counted)."""
+    return math.sqrt(sum((a - b) * (a - b) for a, b in zip(eta[:-1], target[:-1])))
+
+
+def _too_fast(nu, env: Envelope, f: float) -> str | None:
+    """Why the measured motion is beyond the envelope's speed limits times f, or None."""
+    speed = math.hypot(nu[0], nu[1])
+    if speed > env.v_max * f:
+        return f"speed {speed:.2f} m/s over {env.v_max * f:.2f} m/s"
+    if len(nu) == 4 and abs(nu[2]) > env.heave_v_max * f:  # type: ignore[operator]
+        return f"heave rate {abs(nu[2]):.2f} m/s over {env.heave_v_max * f:.2f} m/s"  # type: ignore[operator]
+    if abs(nu[-1]) > env.r_max * f:
+        return f"yaw rate {math.degrees(abs(nu[-1])):.1f} deg/s over {math.degrees(env.r_max * f):.1f} deg/s"
+    return None
+
+
+def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> CoreState:
+    """The runaway monitor ([runaway]): the last line of defence, whatever the model, the gains and the certificate.
+
+    While ACTIVE or HOLD: faster than the envelope's limits times speed_factor for speed_s; or away_m farther from
+    the goal (the reference, when streamed) than the least distance since it was set, for away_s; or saturated
+    without a break for saturated_s -> FAILSAFE "runaway: ...", latched until an operator's arm, with the [runaway]
+    action as the safe output (status `safe_action`: the bridge sets ArduSub's ALT_HOLD or SURFACE for hold, surface).
+    """
+    rc, nav, now = cfg.runaway, inp.nav, inp.now
+    if rc is None or nav is None or s.mode not in modes.ARMED:
+        return s
+    fast = _too_fast(nav.nu, cfg.envelope, rc.speed_factor)
+    fast_t0 = (now if s.fast_t0 == math.inf else s.fast_t0) if fast else math.inf
+    key = "reference" if s.source == "reference" else s.goal
+    target = (s.ref.pos if s.ref is not None else nav.eta) if key == "reference" else (s.goal or nav.eta)
+    d = _distance(nav.eta, target)
+    away_min = d if key != s.away_goal else min(s.away_min, d)
+    away = d > away_min + rc.away_m
+    away_t0 = (now if s.away_t0 == math.inf else s.away_t0) if away else math.inf
+    if (fast_t0, away_min, away_t0) != (s.fast_t0, s.away_min, s.away_t0) or key != s.away_goal:
+        s = replace(s, fast_t0=fast_t0, away_goal=key, away_min=away_min, away_t0=away_t0)
+    why = None
+    if fast and now - fast_t0 >= rc.speed_s:
+        why = f"runaway: {fast} for {rc.speed_s:g} s"
+    elif away and now - away_t0 >= rc.away_s:
+        why = (f"runaway: {d:.1f} m from the {'reference' if key == 'reference' else 'goal'}, {d - away_min:.1f} m farther "
+               f"than its closest, for {rc.away_s:g} s")
+    elif rc.saturated_s > 0.0 and s.saturated_run > 0 and now - s.saturated_t0 >= rc.saturated_s:
+        why = f"runaway: saturated for {rc.saturated_s:g} s without a break"
+    if why is None:
+        return s
+    s = _enter(s, "runaway", now, nav, transitions, why=why)
+    return replace(s, runaway=True, safe_action=rc.action, fast_t0=math.inf, away_t0=math.inf, away_goal=None)
+
+
 def _extrapolated(sp: ReferenceSample, age: float) -> RefState:
     """An external reference sample (eta*, eta*', eta*'' of eqs 9-12) carried `age` seconds on at constant eta*''."""
     a = max(0.0, age)
@@ -412,25 +500,21 @@ def _elapsed(inp: Inputs, cfg: CoreConfig) -> float:
     return cfg.dt if inp.periods <= 1 else min(inp.periods * cfg.dt, max(cfg.dt, CATCH_UP_MAX_S))
 
 
-def _ref_steps(state: RefState, goal: Vec3, cfg: CoreConfig, elapsed: float, speed_cap: float | None) -> RefState:
+def _ref_steps(state: RefState, goal: Vec3, cfg: CoreConfig, elapsed: float, speed_cap: float | None,
+               scale: float = 1.0) -> RefState:
     """The reference model (eqs 9-12) over `elapsed`: one step of dt on time, steps of <= REF_STEP_MAX_S after a stall."""
     if elapsed <= REF_STEP_MAX_S:
-        return ref_step(state, goal, cfg.refm, elapsed, speed_cap)
+        return ref_step(state, goal, cfg.refm, elapsed, speed_cap, scale)
     n = math.ceil(elapsed / REF_STEP_MAX_S)
     for _ in range(n):
-        state = ref_step(state, goal, cfg.refm, elapsed / n, speed_cap)
+        state = ref_step(state, goal, cfg.refm, elapsed / n, speed_cap, scale)
     return state
 
 
-def _modelled(s: CoreState, nav: Nav, cfg: CoreConfig, elapsed: float) -> tuple[RefState, RefState]:
-    """The reference model over `elapsed` towards the goal (eta*, eta*', eta*'' of eqs 9-12) -> (the law's reference, the goal's plan)."""
-    goal = s.goal or nav.eta
-    ref = _ref_steps(s.ref or RefState.at_rest(nav.eta), goal, cfg, elapsed, s.goal_speed)
-    # the plan runs apart from the law's reference only after the reference was conditioned
-    plan = ref if s.plan is None or s.plan is s.ref else _ref_steps(s.plan, goal, cfg, elapsed, s.goal_speed)
-    if plan is not ref and _close(plan, ref):
-        plan = ref  # conditioned and plan met again: one reference from here
-    return ref, plan
+def _modelled(s: CoreState, nav: Nav, cfg: CoreConfig, elapsed: float) -> RefState:
+    """The reference model over `elapsed` towards the goal (eta*, eta*', eta*'' of eqs 9-12), its speed limits
+    lowered by the governor (s.ref_scale)."""
+    return _ref_steps(s.ref or RefState.at_rest(nav.eta), s.goal or nav.eta, cfg, elapsed, s.goal_speed, s.ref_scale)
 
 
 def _reference(s: CoreState, inp: Inputs, cfg: CoreConfig, elapsed: float) -> tuple[CoreState, RefState, RefState]:
@@ -441,10 +525,9 @@ def _reference(s: CoreState, inp: Inputs, cfg: CoreConfig, elapsed: float) -> tu
     else:
         if s.path is not None:
             s = _path_goal(s, inp.now)
-        ref, plan = _modelled(s, inp.nav, cfg, elapsed)  # type: ignore[arg-type]
-    same = plan is ref
+        ref = plan = _modelled(s, inp.nav, cfg, elapsed)  # type: ignore[arg-type]
     ref = limit(ref, cfg.envelope)  # the law is never asked for more than the envelope
-    return s, ref, (ref if same else plan)
+    return s, ref, ref
 
 
 def _transfer_weight(s: CoreState, now: float, transfer_s: float) -> float:
@@ -459,24 +542,27 @@ def _blend(tau_c: Vec3, transfer_from: Vec3, k: float) -> Vec3:
 
 def _antiwindup(s: CoreState, inp: Inputs, cfg: CoreConfig, z3_dot: Vec3, alloc: Allocation, k: float,
                 ref: RefState, plan: RefState, elapsed: float) -> tuple[CoreState, bool]:
-    """Anti-windup: z3 += dt z3' (eq 23, forward Euler; dt the tick's elapsed time) only while the law is delivered; saturated, the reference waits."""
+    """Anti-windup: z3 += dt z3' (eq 23, forward Euler; dt the tick's elapsed time) only while the law is delivered;
+    saturated, the governor slows the reference (its speed limits times ref_scale, down to 0 over slow_down_s)."""
     now = inp.now
     saturated = any(alloc.saturated)
     integrating = s.mode in modes.ARMED and (cfg.antiwindup == "none" or (k >= 1.0 and not saturated))  # the law delivered
     z3 = integrate_z3(s.z3, z3_dot, elapsed) if integrating else s.z3
     run = s.saturated_run + 1 if saturated else 0
-    if cfg.antiwindup == "freeze" and run >= cfg.condition_ticks and s.source == "goal" and s.mode in modes.ARMED:
-        # the reference waits for the vehicle while the thrusters cannot follow it, so
-        # that the errors do not run away; the reference model then brings the vehicle
-        # to the goal within its speed and acceleration limits once they can. Not on
-        # a single saturated tick: a noisy measurement would kick the reference.
-        ref = _conditioned(inp.nav, s.goal or inp.nav.eta, cfg.refm)  # type: ignore[arg-type, union-attr]
-        s = replace(s, conditioned_t=now)
-    elif plan is not ref and now - s.conditioned_t >= 1.0 / cfg.refm.omega:
-        # the thrusters have followed the conditioned reference for the reference model's own
-        # time constant: it is the goal's plan from where the vehicle is, and the error to it is the truth
-        plan = ref
-    return replace(s, ref=ref, plan=plan, z3=z3, last_tau=alloc.tau, saturated_run=run), integrating
+    sat_t0 = (s.saturated_t0 if run > 1 else now) if saturated else math.inf
+    scale = s.ref_scale
+    if cfg.antiwindup == "freeze" and s.source == "goal" and s.mode in modes.ARMED:
+        # The reference waits for the vehicle while the thrusters cannot follow it, so that the errors do not run
+        # away, and goes on towards the goal once they can: it slows and stops on its way, within the reference
+        # model's limits, and is taken to the vehicle only where the vehicle is not moving away from the goal
+        # (_replanned). Not on a single saturated tick: a noisy measurement would kick it.
+        if run >= cfg.condition_ticks:
+            scale = max(0.0, scale - elapsed / cfg.slow_down_s)
+            ref = plan = _replanned(inp.nav, ref, s.goal or inp.nav.eta, cfg.refm, scale)  # type: ignore[arg-type]
+        elif scale < 1.0:
+            scale = min(1.0, scale + elapsed / cfg.speed_up_s)
+    return replace(s, ref=ref, plan=plan, z3=z3, last_tau=alloc.tau, saturated_run=run, saturated_t0=sat_t0,
+                   ref_scale=scale), integrating
 
 
 def _track(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list):
@@ -502,7 +588,7 @@ def _idle_output(s: CoreState, now: float, cfg: CoreConfig) -> tuple[CoreState, 
     """Outside ACTIVE/HOLD: zero, or FAILSAFE's last command for failsafe_hold_s; neutral sticks unless in FAILSAFE."""
     w = cfg.watchdog
     held = (s.mode == modes.FAILSAFE and w.failsafe_output == "hold" and now - s.failsafe_t0 < w.failsafe_hold_s
-            and not s.vehicle_fault)  # a vehicle that is not ours gets neutral, never the last command
+            and not s.vehicle_fault and not s.runaway)  # not ours, or running away: neutral, never the last command
     alloc, pwm = _deliver(cfg, s.failsafe_tau if held else cfg.zero)
     if s.mode not in modes.ARMED and s.mode != modes.FAILSAFE and cfg.rc is not None:
         pwm = neutral()
@@ -521,6 +607,7 @@ def tick(state: CoreState, inp: Inputs, cfg: CoreConfig) -> tuple[CoreState, Out
     s = _guidance(s, inp, cfg.watchdog, transitions)
     if cfg.operator.timeout_s > 0.0:
         s = _operator(s, inp, cfg, transitions)
+    s = _runaway(s, inp, cfg, transitions)
     if s.mode in modes.ARMED and inp.nav is not None:
         # the only event _track raises is "fault" (-> FAILSAFE): its RC output is never the neutral sticks
         s, tau_c, hdz, alloc, pwm, integrating = _track(s, inp, cfg, transitions)
@@ -555,4 +642,7 @@ def make_core_config(cfg, law: LawParams | None = None, min_nav_rate_hz: float =
         min_nav_rate_hz=min_nav_rate_hz,
         zero=(0.0,) * cfg.vehicle.n,
         operator=cfg.operator,
+        runaway=cfg.runaway,
+        slow_down_s=a.slow_down_s,
+        speed_up_s=a.speed_up_s,
     )

@@ -276,7 +276,7 @@ class Controller:
             return self._reply(query, {"ok": False, "reason": f"rejected: {why}", "mode": self.state.mode})
         st = self.state
         # the tick would not take this arm (already armed, or a FAILSAFE arming cannot end): leave the vehicle alone
-        futile = req.cmd == "arm" and (st.mode in modes.ARMED or (st.mode == modes.FAILSAFE and not st.vehicle_fault))
+        futile = req.cmd == "arm" and (st.mode in modes.ARMED or (st.mode == modes.FAILSAFE and not (st.vehicle_fault or st.runaway)))
         if req.cmd in ("arm", "disarm") and self.core_cfg.rc is not None and not futile:
             # a vehicle behind a MAVLink bridge arms first; its refusal is ours
             verdict = self._ask_bridge(req.cmd)
@@ -429,13 +429,14 @@ class Controller:
         lp = self.loop
         err = track = None
         if out is not None and out.ref is not None and self.nav is not None:
-            # the error to the goal's reference (the plan), not to the reference conditioned while saturated
             err = pose_error(self.nav.eta, out.plan.pos)
             track = pose_error(self.nav.eta, out.ref.pos)
         return {
             **bus.envelope(self.src, next(self.seq), time.time()),
             "mode": s.mode,
             "reason": s.reason,
+            "safe_action": s.safe_action if s.mode == modes.FAILSAFE else None,  # a runaway's [runaway] action (the bridge's)
+            "governor": s.ref_scale,  # the reference's speed limits times this: < 1 while saturation slows it
             "since_s": now - self.last_transition[0],
             "rate_hz": self.cfg.controller.rate_hz,
             "clock": self.cfg.clock,

@@ -4,7 +4,7 @@
     ACTIVE    tracking the reference (goal through the reference model, or external samples)
     HOLD      station-keeping at the pose held when entered
     FAILSAFE  a fault (nav lost or too slow, loop overruns, the vehicle disarmed, in another
-              mode or driven by another pilot): the configured safe output
+              mode or driven by another pilot, a runaway): the configured safe output
     STOPPING  shutting down: zero output, terminal
 """
 
@@ -44,6 +44,9 @@ TRANSITIONS: dict[tuple[str, str], tuple[str, str]] = {
     (ACTIVE, "vehicle"): (FAILSAFE, "the vehicle is not phtrack's to command"),
     (HOLD, "vehicle"): (FAILSAFE, "the vehicle is not phtrack's to command"),
     (FAILSAFE, "disarm"): (STANDBY, "disarmed"),
+    (ACTIVE, "runaway"): (FAILSAFE, "runaway"),
+    (HOLD, "runaway"): (FAILSAFE, "runaway"),
+    (FAILSAFE, "reset"): (HOLD, "armed again after a runaway: holding position"),
     (FAILSAFE, "stop"): (STOPPING, "shutting down"),
 }
 

@@ -51,8 +51,14 @@ def _clamp(x: float, lim: float) -> float:
     return lim if x > lim else (-lim if x < -lim else x)
 
 
-def step(state: RefState, goal: Vec3, p: RefModelParams, dt: float, speed_cap: float | None = None) -> RefState:
-    """Advance the reference one tick of `dt` towards `goal`; `speed_cap` lowers v_max."""
+def step(state: RefState, goal: Vec3, p: RefModelParams, dt: float, speed_cap: float | None = None,
+         scale: float = 1.0) -> RefState:
+    """Advance the reference one tick of `dt` towards `goal`; `speed_cap` lowers v_max.
+
+    scale in [0, 1] scales the speed limits (v_max, r_max, heave_v_max; not the accelerations): the anti-windup's
+    governor slows the reference while the thrusters saturate (service/core.py). A speed above the lowered limit comes
+    down at the acceleration limit, never in a step; the unscaled limits hold at every tick.
+    """
     w = p.omega
     k1 = (2.0 * p.zeta + 1.0) * w
     k2 = (2.0 * p.zeta + 1.0) * w * w
@@ -70,15 +76,26 @@ def step(state: RefState, goal: Vec3, p: RefModelParams, dt: float, speed_cap: f
         new_a[i] = _clamp(a[i] + dt * jerk, a_lim[i])
         new_v[i] = v[i] + dt * new_a[i]
     v_max = p.v_max if speed_cap is None else min(p.v_max, speed_cap)
+    limits = [(y, p.r_max, p.r_acc_max)] if n == 3 else [(2, p.heave_v_max, p.heave_a_max), (y, p.r_max, p.r_acc_max)]
+    if scale < 1.0 and dt > 0.0:  # the governor's lower limits: approached at the acceleration limits
+        speed = math.hypot(new_v[0], new_v[1])
+        if speed > v_max * scale:
+            k = v_max * scale / speed
+            for i in (0, 1):
+                new_v[i] = v[i] + _clamp(new_v[i] * k - v[i], p.a_max * dt)
+                new_a[i] = (new_v[i] - v[i]) / dt
+        for i, v_lim, a_lim_i in limits:
+            if abs(new_v[i]) > v_lim * scale:
+                new_v[i] = v[i] + _clamp(math.copysign(v_lim * scale, new_v[i]) - v[i], a_lim_i * dt)
+                new_a[i] = (new_v[i] - v[i]) / dt
     speed = math.hypot(new_v[0], new_v[1])
-    if speed > v_max:
+    if speed > v_max:  # the limits themselves (the envelope's, at most): never exceeded
         k = v_max / speed
         for i in (0, 1):
             # at the limit, stop accelerating further along the velocity
             new_a[i] = (new_v[i] * k - v[i]) / dt if dt > 0 else 0.0
             new_a[i] = _clamp(new_a[i], p.a_max)
             new_v[i] *= k
-    limits = [(y, p.r_max, p.r_acc_max)] if n == 3 else [(2, p.heave_v_max, p.heave_a_max), (y, p.r_max, p.r_acc_max)]
     for i, v_lim, a_lim_i in limits:
         if abs(new_v[i]) > v_lim:
             lim = math.copysign(v_lim, new_v[i])

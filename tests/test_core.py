@@ -209,7 +209,8 @@ def test_antiwindup_prevents_overshoot_after_long_saturation(dcfg, cfg):
     import multiprocessing
 
     with multiprocessing.get_context("spawn").Pool(2) as pool:  # spawn: no fork of a process with Zenoh threads
-        runs = [pool.apply_async(_after_saturation, (dcfg, cfg, aw)) for aw in ("freeze", "none")]
+        # the anti-windup alone: 10 s saturated trips the runaway monitor (tests/test_runaway.py), so it is off here
+        runs = [pool.apply_async(_after_saturation, (dcfg, replace(cfg, runaway=None), aw)) for aw in ("freeze", "none")]
         (sat, drift, north, still), (sat_n, drift_n, north_n, still_n) = (r.get(timeout=600) for r in runs)
     assert sat > 9000 and drift > 5.0  # saturated nearly all the 10 s, pushed metres away
     # With anti-windup the vehicle comes back at the reference model's speed and stops
@@ -299,6 +300,7 @@ def test_external_reference_is_carried_to_now_at_constant_acceleration():
 @pytest.mark.parametrize("told", [True, False])
 def test_a_tick_after_a_stall_advances_the_reference_by_the_time_that_passed(dcfg, cfg, told):
     # a 60 m leg at v_max; the stalled loop misses 20 of every 100 deadlines (a 20 ms stall every 0.1 s)
+    cfg = replace(cfg, runaway=None)  # the catch-up alone: run one dt per tick (told=False) and the runaway monitor trips
     steady, stalled = Loop(dcfg, cfg, current=(5.0, 2.0, 0.0)), Loop(dcfg, cfg, current=(5.0, 2.0, 0.0))
     for lp in (steady, stalled):
         lp.step()

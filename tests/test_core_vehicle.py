@@ -8,13 +8,14 @@ what the bridge would report.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
 from service import modes
 from service.bus import Envelope, Nav, VehicleState
 from service.config import load_daemon
-from service.core import Inputs, _conditioned, make_core_config, tick
+from service.core import Inputs, make_core_config, tick
 from service.law import wrap_angle
 from service.rc_map import NEUTRAL
 from plant_sim.dynamics import rk4_step
@@ -140,21 +141,37 @@ def test_just_after_arming_a_lagging_heartbeat_is_believed_only_after_the_grace(
     assert lp.state.mode == modes.FAILSAFE and "disarmed" in lp.state.reason
 
 
-def test_the_conditioned_reference_never_follows_motion_away_from_the_goal(cfg):
-    p = cfg.refm
-    goal = (10.0, 0.0, 0.0)
-    # spinning away from the goal heading, drifting sideways and backwards: all of it braked
-    r = _conditioned(Nav(Envelope("n", 1, 0.0), (2.0, 1.0, 0.5), (-0.3, 0.4, 0.8)), goal, p)
-    assert r.pos == (2.0, 1.0, 0.5) and r.vel[2] == 0.0 and r.acc == (0.0, 0.0, 0.0)
-    assert r.vel[0] * (goal[0] - 2.0) + r.vel[1] * (goal[1] - 1.0) >= 0.0
-    # moving towards the goal and turning towards its heading: kept, within the limits
-    r = _conditioned(Nav(Envelope("n", 1, 0.0), (0.0, 0.0, 0.5), (3.0, 0.0, -5.0)), goal, p)
-    assert r.vel[2] == -p.r_max and math.hypot(r.vel[0], r.vel[1]) == pytest.approx(p.v_max)
+def test_saturated_the_reference_never_follows_the_vehicle_away_from_the_goal(dcfg, cfg):
+    """Issue 22: the anti-windup once put the reference at a saturated vehicle whatever its motion, so a vehicle going
+    away was followed. Now, saturated, the reference slows (the governor) and is taken to the vehicle only while the
+    vehicle is not moving away from the goal: a 10 m goto against a current the thrusters cannot hold for 4 s (the
+    runaway monitor, which would stop this, off: tests/test_runaway.py)."""
+    lp = armed_loop(dcfg, replace(cfg, runaway=None))
+    lp.goal((10.0, 0.0, 0.0))
+    lp.run_until(4.0)
+    lp.current = (-400.0, 0.0, 0.0)  # beyond the thrusters' surge force: pushed back whatever the law does
+    lp.run_until(8.0)
+    lp.current = (0.0, 0.0, 0.0)
+    lp.run_until(45.0)
+    log = [(t, o, x) for t, m, o, x in lp.log if m == modes.ACTIVE]
+    sat = [(t, o, x) for t, o, x in log if any(o.alloc.saturated)]
+    assert len(sat) > 100, "the current saturates the thrusters"
+    away = 0
+    for (_, a, _), (_, b, x) in zip(log, log[1:]):
+        if x[3] < -1e-3:  # the vehicle moving away from the goal (north at heading 0): the reference never follows
+            away += 1
+            assert b.ref.pos[0] >= a.ref.pos[0] - 1e-9, (a.ref.pos, b.ref.pos, x)
+    assert away > 50, "it was pushed back"
+    assert lp.state.ref_scale == 1.0  # the governor gave the speed back
+    north = [x[0] for t, _, x in log if t > 8.0]
+    assert max(north) < 10.0 + 0.01, "no overshoot once it could follow again"
+    assert math.hypot(lp.x[0] - 10.0, lp.x[1]) < 0.02 and abs(wrap_angle(lp.x[2])) < 0.01, lp.x
 
 
-def test_a_spin_under_saturation_is_braked_and_status_sees_the_real_error(dcfg, cfg):
-    # tracking a goal, the vehicle is twisted by more yaw moment than its thrusters have (a snagged tether) for 1.5 s
-    lp = armed_loop(dcfg, cfg)
+def test_a_spin_under_saturation_is_braked_and_the_heading_goal_kept(dcfg, cfg):
+    # tracking a goal, the vehicle is twisted by more yaw moment than its thrusters have (a snagged tether) for 1.5 s;
+    # the runaway monitor off (it would stop the spin at 45 deg/s: tests/test_runaway.py)
+    lp = armed_loop(dcfg, replace(cfg, runaway=None))
     lp.goal((3.0, 0.0, 0.0))
     lp.run_until(6.0)
     lp.current = (0.0, 0.0, 45.0)
@@ -165,10 +182,10 @@ def test_a_spin_under_saturation_is_braked_and_status_sees_the_real_error(dcfg, 
     sat = [(t, o, x) for t, o, x in log if any(o.alloc.saturated)]
     assert len(sat) > 100, "the twist saturates the yaw moment"
     for _, o, x in sat:  # while saturated, the law's heading reference never turns away from the goal's heading
-        assert o.ref.vel[2] * wrap_angle(0.0 - o.ref.pos[2]) >= -1e-12
-    # the error reported is against the goal's plan, which conditioning never moves
-    worst_plan = max(abs(wrap_angle(x[2] - o.plan.pos[2])) for _, o, x in log)
-    worst_law = max(abs(wrap_angle(x[2] - o.ref.pos[2])) for _, o, x in log)
-    assert worst_plan > math.radians(20.0) and worst_plan > 3 * worst_law, (worst_plan, worst_law)
+        # (but for the reference model's own overshoot of the goal heading after a re-plan at the spin's rate: < 50 mrad)
+        e = wrap_angle(0.0 - o.ref.pos[2])
+        assert o.ref.vel[2] * e >= 0.0 or abs(e) < 0.05, (o.ref, x)
+    worst = max(abs(wrap_angle(x[2] - o.ref.pos[2])) for _, o, x in log)
+    assert worst > math.radians(20.0), worst  # the twist is seen as an error, never absorbed into the reference
     assert abs(wrap_angle(lp.x[2])) < 0.01 and math.hypot(lp.x[0] - 3.0, lp.x[1]) < 0.02
-    assert lp.state.plan is lp.state.ref  # plan and reference met again at the goal
+    assert lp.state.plan is lp.state.ref
