@@ -189,24 +189,26 @@ class OverridePolicy:
         return self, None, False
 
 
-def foreign_channel(seen, stamp: float, sent, window_s: float = 0.2, tol_us: int = 2):
+def foreign_channel(seen, stamp: float, sent, window_s: float = 0.2, tol_us: int = 2, idle=NEUTRAL8):
     """The first of channels 1-8 on RC_CHANNELS that this bridge did not send, or None.
 
     seen: the channel values (chan1_raw...); stamp: when the vehicle sampled them, on the local
     clock; sent: [(local send time, channels 1-8)], oldest first. What the vehicle applies at
     `stamp` is one of the values sent within `window_s` before it (the uplink's latency) or the
     last one before those (ArduSub keeps the last override); when nothing was sent in that
-    window, neutral is also expected (the bridge always ends with neutral). 0 and UINT16_MAX
-    (no value) are skipped. Returns (channel number, value seen, nearest value expected).
+    window, `idle` is also expected (neutral: the bridge always ends with neutral). 0 and UINT16_MAX
+    (no value, or a channel the caller checks otherwise) are skipped, in `seen` and in what was sent.
+    Returns (channel number, value seen, nearest value expected).
     """
     in_window = [c for t, c in sent if stamp - window_s <= t <= stamp + 0.02]
     before = [c for t, c in sent if t < stamp - window_s][-1:]
-    cands = in_window + before + ([] if in_window else [NEUTRAL8])
+    cands = in_window + before + ([] if in_window else [idle])
     for i, v in enumerate(tuple(seen)[:8]):
         if v in (RC_RELEASE, RC_IGNORE):
             continue
-        if all(abs(v - c[i]) > tol_us for c in cands):
-            return i + 1, int(v), int(min((c[i] for c in cands), key=lambda e: abs(v - e)))
+        want = [c[i] for c in cands if c[i] not in (RC_RELEASE, RC_IGNORE)]
+        if want and all(abs(v - e) > tol_us for e in want):
+            return i + 1, int(v), int(min(want, key=lambda e: abs(v - e)))
     return None
 
 

@@ -29,8 +29,12 @@ RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) pilot input; ArduSub's own safety stays
   3-vectors for a 3-DOF `vehicle`, 4-vectors for a 4-DOF one (D = z, w = vz: the vehicle level);
   status reports the ages it applied (nav_age_ms p50/p99: transport jitter and the bridge's
   holding time; the vehicle's own state lag is not visible in MAVLink's send-time stamps).
+- The controller's status (`phtrack/<v>/status`): its mode, reason and runaway safe action, aged: older than 3 of its
+  periods (the median of its last intervals; the daemon's [status] rate_hz) + 0.2 s, 0.8 s at the shipped 5 Hz, the
+  controller is unknown (`controller_mode` None in bridge/status, at once) and treated as dead: its commands no longer
+  count, whatever cmd/rc says (neutral sticks, then `on_stale`, below), and its STANDBY disarms nothing.
 - Pilot input only while there is something to say (clients/ardusub.py, OverridePolicy):
-  the daemon's commands, fresh (within `command_timeout_s`) and from an armed controller
+  the daemon's commands, fresh (within `command_timeout_s`, the controller's status fresh) and from an armed controller
   mode (ACTIVE, HOLD, FAILSAFE), are sent at `command_rate_hz` (channels 4-6, and 3, the throttle, for a
   4-DOF vehicle; 1-2 and 7-8 always neutral): as they are while the vehicle
   is in the bridge's mode, as neutral sticks while another GCS has put it in another mode
@@ -41,41 +45,58 @@ RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) pilot input; ArduSub's own safety stays
   (MAV_CMD_COMPONENT_ARM_DISARM 0), an ArduSub mode name such as "SURFACE" or "POSHOLD"
   (MAV_CMD_DO_SET_MODE), or "hold_neutral" (nothing): each confirmed by COMMAND_ACK (3 tries,
   1 s each; a refusal is reported with ArduSub's STATUSTEXT), skipped when the vehicle is
-  disarmed. Then the bridge sends no pilot input at all, not even release values: every
+  disarmed, and a "disarm" skipped when phtrack did not arm the vehicle (below). Then the bridge sends no pilot input at
+  all (but the marker, only while another pilot is live: below), not even release values: every
   RC_CHANNELS_OVERRIDE or MANUAL_CONTROL counts as pilot input, so only silence lets
   ArduSub's pilot-input failsafe (FS_PILOT_INPUT, default 2 = disarm, after FS_PILOT_TIMEOUT,
   3 s) act. ArduSub keeps the last override values after RC_OVERRIDE_TIME: the bridge's last
   values are always neutral, throttle (channel 3) included: on every stop a buoyant vehicle rises (no heave thrust),
   the usual ROV failsafe.
 - Clean exit (SIGTERM, SIGINT): neutral sticks (0.2 s), then `on_exit` (the same choices;
-  default "disarm") confirmed by COMMAND_ACK within 2 s, then exit: the last command is
-  never left applied. Killed (SIGKILL): ArduSub keeps the last command until its pilot-input
+  default "disarm", skipped for a vehicle phtrack did not arm) confirmed by COMMAND_ACK within 2 s, then exit: the last
+  command is never left applied. A vehicle another GCS armed, to which the bridge sends nothing, is left alone. Killed (SIGKILL): ArduSub keeps the last command until its pilot-input
   failsafe fires (FS_PILOT_TIMEOUT), or its GCS failsafe (FS_GCS_ENABLE, FS_GCS_TIMEOUT) if
   that is off.
 - Another pilot: the bridge remembers the channel values it sent (MANUAL_CONTROL turned into
   channels as ArduSub does, with `js_gain` = the vehicle's JS_GAIN_DEFAULT, read from the vehicle
-  when it answers PARAM_REQUEST_READ). RC_CHANNELS channels 1-8 that differ by more than 2 us
+  when it answers PARAM_REQUEST_READ). RC_CHANNELS channels 1-6 and 8 that differ by more than 2 us
   from every value sent within 0.5 s before the vehicle sampled them (or from the last one
   before; or from neutral while the bridge sends nothing) are another GCS's MANUAL_CONTROL or
-  overrides: `other_pilot` in bridge/status says what was seen, kept 0.5 s after the last
-  such sample, an event on each change. ArduSub applies whichever pilot input came last, so
-  a competing GCS shows on a share of the samples (its rate x the gap to the bridge's next
-  message; the bridge's send times are jittered +-30 % so no fixed phase hides it): the
-  detection time depends on its rate and on `rc_channels_hz`; values equal to what the
-  bridge itself sent within 0.2 s (e.g. neutral sticks right after neutral) cannot be told
-  apart. Measured on the face: a second GCS's centred MANUAL_CONTROL at 25 Hz against the
-  controller driving, detected in 0.00-0.05 s (5 runs).
+  overrides. ArduSub applies whichever override came last before its 50 Hz RC read, so against the
+  bridge's own stream a competing GCS shows on a share of the samples only (the bridge's send
+  times are jittered +-30 % so no fixed phase hides it), and a centred joystick's channels 1-6 are
+  the bridge's neutral sticks. So channel 7 (camera pan, RC7 = MOUNT1_YAW), which every
+  MANUAL_CONTROL sets to 1500, carries the bridge's marker: 1503 us (3 us: inside the mount's own
+  10 us dead band; nothing else on a BlueROV2), written every 0.5 s (`command = "rc"`: in its
+  RC overrides, which otherwise leave channel 7 alone, UINT16_MAX), and ArduSub keeps it until
+  someone writes there. RC_CHANNELS showing the marker and then not (or not within 0.5 s of
+  writing it) is another pilot, sticks centred or not, from its first message to its last. While
+  silent the bridge writes the marker alone (every other channel UINT16_MAX) every 0.5 s only while
+  such a pilot is live on it: each is pilot input for ArduSub, and a value merely left over on the
+  channels must not hold off ArduSub's pilot-input failsafe; once the pilot is gone the marker stays
+  and the flag clears (within 1.1 s of its last message: 0.5 s to the next marker, 0.5 s of hold).
+  `other_pilot` in bridge/status says what was seen, kept 0.5 s after the last such sample, an event
+  on each change. Arming with `other_pilot` set: refused while the marker (written by the
+  arming's neutral sticks) is overwritten, else the flag is taken as a value left over and
+  cleared. With `command = "manual"` the bridge's own MANUAL_CONTROL sets channel 7 too: the marker
+  is written once when it falls silent, and while it sends only the share of samples shows another
+  pilot. Measured on the face (ArduSub's 50 Hz RC read modelled), a second GCS's centred
+  MANUAL_CONTROL at 25 Hz against the controller driving: detected in 0.02-0.03 s, kept for as
+  long as it was sent, cleared 0.7-0.9 s after it stopped.
 - Arming only on explicit request: the controller's `arm` asks the bridge
   (`phtrack/<v>/bridge/control`), which first sends neutral sticks until RC_CHANNELS shows
   them (ArduSub refuses to arm with sticks off neutral, "Arm: Yaw (RC4) is not neutral"),
   then sets the configured mode and arms, each acknowledged or refused with ArduSub's reason
-  (and STATUSTEXT) back to the CLI; the controller's STANDBY disarms the vehicle.
+  (and STATUSTEXT) back to the CLI. From then the vehicle is phtrack's (`armed_by_phtrack` in bridge/status) until it is
+  seen disarmed (HEARTBEAT, "Disarming motors") or rebooted: only such a vehicle does the bridge disarm, when its
+  controller asks (its `disarm`, or its STANDBY, fresh, after the arm), and by `on_stale` / `on_exit`. A vehicle another
+  GCS armed while phtrack is idle is theirs: the bridge sends it nothing and leaves it armed.
 - `phtrack/<v>/bridge/status` at 2 Hz and at once when vehicle_alive, vehicle_armed,
   vehicle_mode or other_pilot change: vehicle_alive, vehicle_armed, vehicle_mode (custom_mode),
   vehicle_mode_name, expected_mode, other_pilot, failsafe (the newest failsafe STATUSTEXT or
   the bridge's own stale/exit action; cleared by an arm), nav_age_ms, rates_hz,
-  commands_fresh, pilot_input (sending | neutral | silent), events, controller_mode, rejected,
-  realtime (the send thread runs as [realtime] asks).
+  commands_fresh, pilot_input (sending | neutral | silent), events, controller_mode (None: unknown), armed_by_phtrack,
+  rejected, realtime (the send thread runs as [realtime] asks); at once also when controller_mode changes.
 """
 
 from __future__ import annotations
@@ -85,6 +106,7 @@ import logging
 import math
 import random
 import signal
+import statistics
 import sys
 import threading
 import time
@@ -117,6 +139,14 @@ ACK_TIMEOUT_S = 1.0
 ACTION_TRIES = 3
 EXIT_ACTION_BOUND_S = 2.0
 RATE_RECHECK_S = (2.5, 20.0)  # telemetry re-requests: first and longest spacing
+CONTROLLER_PERIODS = 3  # the controller's status older than this many of its periods (+ the slack): the controller unknown
+CONTROLLER_SLACK_S = 0.2
+CONTROLLER_FIRST_PERIOD_S = 1.0  # its period until two statuses have come (the daemon's [status] rate_hz: 0.1-100 Hz)
+PROBE_CH = 6  # 0-based: channel 7 (camera pan, RC7 = MOUNT1_YAW), which every MANUAL_CONTROL sets to 1500
+PROBE_US = 1503  # the bridge's marker on it: 3 us off its trim (the mount's own dead zone is 10 us)
+PROBE_PERIOD_S = 0.5  # the marker written again this often while the bridge sends, and while another pilot is live
+PROBE_ARM_QUIET_S = 0.15  # arming over a flagged other pilot: the marker seen kept this long = nobody writes
+SAFE_ACTIONS = {"hold": "ALT_HOLD", "surface": "SURFACE"}  # the controller's runaway safe action -> ArduSub mode
 
 
 @dataclass(frozen=True)
@@ -232,8 +262,13 @@ class Bridge:
         self.control_gate = bus.Gate()  # bridge/control queries: fresh and in order, or refused
         self._control_lock = threading.Lock()
         self.rejected: collections.Counter = collections.Counter()  # cmd/rc samples refused, by reason
-        self.controller_mode = None
+        self._controller: dict = {}  # the controller's newest status: mode, reason, safe_action
         self._controller_t = -math.inf  # when its status last came
+        self._controller_periods: collections.deque = collections.deque(maxlen=10)  # s between its statuses
+        self.armed_by_phtrack = False  # the bridge armed it (the controller asked) and it has not been disarmed since
+        self._runaway_acted = False  # this FAILSAFE's safe action taken
+        self._runaway_mode: str | None = None  # the mode the bridge put the vehicle in for a runaway (restored on HOLD/ACTIVE)
+        self._runaway_thread: threading.Thread | None = None
         self._armed_at = -math.inf  # when an arm request last succeeded
         self._last_arm_try = -math.inf
         self.acks: dict[int, tuple[int, float]] = {}  # command -> (result, monotonic time)
@@ -242,6 +277,13 @@ class Bridge:
         self._sent: collections.deque = collections.deque(maxlen=int(cfg.command_rate_hz * 3) + 10)  # (t, channels 1-8)
         self._sent_lock = threading.Lock()
         self.rc_seen = None  # (local receive time, channels 1-8)
+        # channel 7, the marker: what the bridge last wrote there (None: not yet known), when, whether RC_CHANNELS has shown
+        # it since, when it was last written, and when RC_CHANNELS last showed it overwritten (another pilot, live)
+        self._ch7: int | None = None
+        self._ch7_t = -math.inf
+        self._ch7_seen = False
+        self._plant_t = -math.inf
+        self._ch7_foreign_t = -math.inf
         self.other_pilot: str | None = None
         self._other_pilot_t = -math.inf
         self.js_gain = cfg.js_gain
@@ -314,8 +356,16 @@ class Bridge:
         if armed != self.vehicle_armed or mode != self.vehicle_mode or lost_for > self.cfg.heartbeat_timeout_s:
             self._changed.set()
         self.vehicle_hb, self.vehicle_armed, self.vehicle_mode = now, armed, mode
+        if not armed:
+            self._not_phtracks("its heartbeat says disarmed")
         if math.isfinite(lost_for) and lost_for > self.cfg.heartbeat_timeout_s:
             self.request_telemetry(f"vehicle heartbeat back after {lost_for:.1f} s")
+
+    def _not_phtracks(self, why: str) -> None:
+        """The vehicle is no longer one phtrack armed: the bridge will not disarm it (another GCS may arm it next)."""
+        if self.armed_by_phtrack:
+            self.armed_by_phtrack = False
+            self._event(f"vehicle disarmed ({why}): no longer armed by phtrack")
 
     def _command(self, command: int, *params: float) -> None:
         p = list(params) + [0.0] * (7 - len(params))
@@ -371,6 +421,19 @@ class Bridge:
         if rebooted:
             self._recheck_s = RATE_RECHECK_S[0]
             self.request_telemetry("the vehicle rebooted (time_boot_ms went back)")
+            self._rebooted()
+
+    def _rebooted(self) -> None:
+        """A rebooted ArduSub is disarmed, its overrides cleared and its channels at 1500 (Sub::init_rc_in): nothing the
+        bridge or another pilot sent before is on them."""
+        self._not_phtracks("the vehicle rebooted")
+        with self._sent_lock:
+            self._sent.clear()
+            self._ch7, self._ch7_t, self._ch7_seen, self._plant_t = None, -math.inf, False, -math.inf
+        if self.other_pilot is not None:
+            self._event("other pilot: the vehicle rebooted, its channels are at 1500")
+            self.other_pilot = None
+            self._changed.set()
 
     def _rx(self) -> None:
         while not self._stop.is_set():
@@ -442,6 +505,8 @@ class Bridge:
     def _statustext(self, m) -> None:
         text = m.text if isinstance(m.text, str) else bytes(m.text).decode(errors="replace")
         self._event(f"ArduSub: {text}")
+        if text.startswith("Disarming motors"):  # AP_Arming_Sub::disarm, on every disarm (the heartbeat may be 1 s away)
+            self._not_phtracks("ArduSub: Disarming motors")
         if is_failsafe_text(text):
             self.failsafe = f"ArduSub: {text}"
 
@@ -449,14 +514,22 @@ class Bridge:
         """Another pilot: channel values this bridge did not send (clients/ardusub.py, foreign_channel)."""
         seen = tuple(getattr(m, f"chan{i}_raw") for i in range(1, 9))
         self.rc_seen = (now, seen)
-        stamp = self.clock.local_time(m.time_boot_ms) if math.isfinite(self.clock.offset) else now
+        stamp = min(now, self.clock.local_time(m.time_boot_ms) if math.isfinite(self.clock.offset) else now)
         with self._sent_lock:
             sent = list(self._sent)
-        f = foreign_channel(seen, min(stamp, now), sent, SENT_WINDOW_S)
+            marker = self._marker(seen[PROBE_CH], stamp, now)
+            idle = NEUTRAL8[:PROBE_CH] + (RC_IGNORE,) + NEUTRAL8[PROBE_CH + 1:]
+        # channel 7 is the marker's (below); the others against what was sent
+        f = foreign_channel(seen[:PROBE_CH] + (RC_IGNORE,) + seen[PROBE_CH + 1:], stamp, sent, SENT_WINDOW_S, idle=idle)
+        f = f or marker
         if f is not None:
             ch, v, want = f
             what = "sends nothing" if self.policy.phase == "silent" else f"sent {want} us"
-            text = f"channel {ch} at {v} us, this bridge {what}: another GCS's MANUAL_CONTROL or RC override"
+            if ch == PROBE_CH + 1:
+                mark = f"over this bridge's {want} us marker" if want == PROBE_US else f"where {want} us was"
+                text = f"channel {ch} at {v} us {mark}: another GCS's MANUAL_CONTROL (sticks centred or not) or RC override"
+            else:
+                text = f"channel {ch} at {v} us, this bridge {what}: another GCS's MANUAL_CONTROL or RC override"
             self._other_pilot_t = now
             if self.other_pilot is None or not self.other_pilot.startswith(f"channel {ch} "):
                 self._event(f"other pilot: {text}")
@@ -466,6 +539,40 @@ class Bridge:
             self._event("other pilot: no longer seen")
             self.other_pilot = None
             self._changed.set()
+
+    def _marker(self, v: int, stamp: float, now: float):
+        """Channel 7 against the bridge's marker (under _sent_lock): (7, value, marker) when someone overwrote it, or None.
+
+        Every MANUAL_CONTROL sets channel 7 (camera pan) to 1500 and the bridge's own RC overrides leave it alone but for
+        the marker (PROBE_US) every PROBE_PERIOD_S, so a joystick with centred sticks, whose channels 1-6 are what the
+        bridge's neutral sticks are, still shows there, and keeps showing: ArduSub applies the newest override and keeps
+        it. Overwritten = RC_CHANNELS showed the marker and then not, or never within SENT_WINDOW_S of writing it."""
+        if v in (RC_RELEASE, RC_IGNORE):
+            return None
+        if self._ch7 is None:  # connected (or rebooted): whatever channel 7 holds is the baseline
+            self._ch7, self._ch7_t, self._ch7_seen = int(v), stamp, True
+            return None
+        if abs(v - self._ch7) <= 2:
+            self._ch7_seen = True
+            return None
+        if self._ch7_seen or stamp - self._ch7_t > SENT_WINDOW_S:
+            self._ch7_foreign_t = now
+            return PROBE_CH + 1, int(v), int(self._ch7)
+        return None  # written, not applied yet
+
+    def _ch7_written(self, value: int, t: float) -> None:
+        """The bridge wrote `value` on channel 7 at t (under _sent_lock)."""
+        if value != self._ch7:
+            self._ch7, self._ch7_t, self._ch7_seen = value, t, False
+        if value == PROBE_US:
+            self._plant_t = t
+
+    def _probe_due(self, now: float) -> bool:
+        """While silent: write the marker again? Only while another pilot is live on channel 7 (it overwrote the marker
+        within PROBE_PERIOD_S + OTHER_PILOT_HOLD_S), every PROBE_PERIOD_S: the probe is pilot input for ArduSub, and a
+        value merely left over on the channels (no one writing) must not hold off ArduSub's pilot-input failsafe."""
+        return (self.other_pilot is not None and now - self._ch7_foreign_t < PROBE_PERIOD_S + OTHER_PILOT_HOLD_S
+                and now - self._plant_t >= PROBE_PERIOD_S and now - self.vehicle_hb <= self.cfg.heartbeat_timeout_s)
 
     # ------------------------------------------------------------------ MAVLink out
 
@@ -484,10 +591,15 @@ class Bridge:
             if why is not None:
                 self._send_telemetry_requests(why)
             self._drain_commands(now)
-            fresh = self.pwm is not None and now - self.pwm_rx <= self.cfg.command_timeout_s
+            # the controller's commands count while they are fresh and its status too: a controller whose status stopped
+            # is a dead one, whatever its commands say
+            fresh = self.pwm is not None and now - self.pwm_rx <= self.cfg.command_timeout_s and self._controller_fresh(now)
             theirs = self._not_ours()
+            runaway = self._runaway_action(now)
             if self._force_neutral:
                 commanded = NEUTRAL8
+            elif runaway == "neutral":
+                commanded = None  # the controller's runaway safe action: neutral sticks, then on_stale, as for stale commands
             elif fresh and self.pwm_mode in ARMED_MODES and theirs is None:
                 # in another mode (another GCS's GUIDED, say) only neutral sticks: harmless there, and they keep
                 # ArduSub's pilot-input failsafe from disarming a vehicle the other GCS is driving
@@ -502,17 +614,23 @@ class Bridge:
             else:
                 self.policy, out, act = self.policy.step(now, commanded)
             if self.policy.phase != phase:
-                cause = (theirs if theirs is not None else f"controller {self.pwm_mode}" if fresh
-                         else f"commands stale {self.cfg.command_timeout_s:g} s")
+                cause = (theirs if theirs is not None else "controller runaway, safe action neutral" if runaway == "neutral"
+                         else f"controller {self.pwm_mode}" if fresh else
+                         f"commands stale {self.cfg.command_timeout_s:g} s" if self._controller_fresh(now)
+                         else "controller status stale")
                 note = f" ({cause}: neutral sticks)" if self.policy.phase == "neutral" else ""
                 self._event(f"pilot input: {self.policy.phase}{note}")
             if out is not None:
                 self._pilot_input(out)
+            elif self._probe_due(now) or (self.policy.phase != phase and self._ch7 != PROBE_US):
+                self._probe(now)  # another pilot live on channel 7; or gone silent with the marker not there (manual)
             if act:
-                why = (f"controller {self.pwm_mode}, nothing to send" if fresh else
+                why = ("controller runaway: safe action neutral" if runaway == "neutral" else
+                       f"controller {self.pwm_mode}, nothing to send" if fresh else
                        f"commands stale ({self.cfg.command_timeout_s:g} s, then {self.cfg.stale_action_after_s:g} s neutral)")
                 self._start_action(self.cfg.on_stale, why)
             self._follow_controller(now)
+            self._follow_runaway(now)
             # jittered (+-30 %, mean period kept): a competing GCS's messages cannot stay in a fixed phase with
             # ours, so its share of the applied values shows on RC_CHANNELS samples (another pilot)
             time.sleep(max(0.0, period * random.uniform(0.7, 1.3) - (time.monotonic() - now)))
@@ -531,22 +649,45 @@ class Bridge:
         Remembered before it is written, stamped with the time before the write: a sending thread
         preempted after the write (a loaded computer) must not let the vehicle's RC_CHANNELS echo of
         it arrive before the bridge knows it sent it (CI once took its own value for another pilot's)."""
+        now = time.monotonic()
         if self.cfg.command == "rc":
-            expected = tuple(channels)
-            send = ("rc_channels_override", self.target[0], self.target[1], *channels)
+            # channel 7 left alone (UINT16_MAX) but for the marker every PROBE_PERIOD_S: what anyone else writes there
+            # stays until then (another pilot, below)
+            plant = self._ch7 != PROBE_US or now - self._plant_t >= PROBE_PERIOD_S
+            out = tuple(channels[:PROBE_CH]) + (PROBE_US if plant else RC_IGNORE,) + tuple(channels[PROBE_CH + 1:8])
+            expected, ch7 = tuple(channels[:PROBE_CH]) + (RC_IGNORE,) + tuple(channels[PROBE_CH + 1:8]), PROBE_US if plant else None
+            send = ("rc_channels_override", self.target[0], self.target[1], *out)
         else:
             x, y, z, r = manual_control_for(channels, self.js_gain, self.cfg.heave)
             expected = manual_control_channels(x, y, z, r, self.js_gain)
+            ch7, expected = expected[PROBE_CH], expected[:PROBE_CH] + (RC_IGNORE,) + expected[PROBE_CH + 1:]
             send = ("manual_control", self.target[0], x, y, z, r, 0)
-        entry = (time.monotonic(), expected)
+        self._write(now, expected, ch7, send)
+
+    def _probe(self, now: float) -> None:
+        """The marker on channel 7 alone (every other channel UINT16_MAX: no stick touched)."""
+        out = (RC_IGNORE,) * PROBE_CH + (PROBE_US,) + (RC_IGNORE,) * (7 - PROBE_CH)
+        self._write(now, None, PROBE_US, ("rc_channels_override", self.target[0], self.target[1], *out))
+
+    def _write(self, now: float, expected, ch7: int | None, send: tuple) -> None:
+        """One pilot-input message: what ArduSub will show for it (channels 1-8, channel 7 apart, which _ch7 follows; None: no
+        stick touched, nothing to remember) remembered first, then sent."""
         with self._sent_lock:
-            self._sent.append(entry)
+            entry = (now, expected) if expected is not None else None
+            if entry is not None:
+                self._sent.append(entry)
+            if ch7 is not None:
+                saved = (self._ch7, self._ch7_t, self._ch7_seen, self._plant_t)
+                self._ch7_written(ch7, now)
         if not self._send(*send):
             with self._sent_lock:
                 try:
-                    self._sent.remove(entry)
+                    if entry is not None:
+                        self._sent.remove(entry)
                 except ValueError:
                     pass
+                if ch7 is not None:
+                    self._ch7, self._ch7_t, self._ch7_seen, self._plant_t = saved
 
     def _drain_commands(self, now: float) -> None:
         while True:
@@ -566,8 +707,10 @@ class Bridge:
             self.pwm, self.pwm_rx, self.pwm_mode = rc.pwm, now, rc.mode
 
     def _follow_controller(self, now: float) -> None:
-        """Disarm the vehicle when the controller is disarmed. Arming is only ever on request."""
-        if not self.cfg.arm_with_controller or self.controller_mode != "STANDBY" or not self.vehicle_armed:
+        """Disarm the vehicle when the controller is disarmed (its status fresh, STANDBY), if phtrack armed it: a vehicle
+        another GCS armed while phtrack is idle is theirs. Arming is only ever on request."""
+        if (not self.cfg.arm_with_controller or self.controller_mode != "STANDBY" or not self.vehicle_armed
+                or not self.armed_by_phtrack):
             return
         if self._controller_t < self._armed_at + ARM_GRACE_S:
             return  # that STANDBY may predate the arm the controller itself asked for
@@ -575,6 +718,60 @@ class Bridge:
             self._last_arm_try = now
             self._command(self.mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)
             self._event("controller STANDBY: disarming")
+
+    def _runaway_action(self, now: float) -> str | None:
+        """The controller's runaway safe action ("neutral", "hold", "surface") while its fresh status says FAILSAFE with one."""
+        c = self._controller
+        if c.get("mode") != "FAILSAFE" or not self._controller_fresh(now):
+            return None
+        a = c.get("safe_action")
+        return a if a in ("neutral", *SAFE_ACTIONS) else None
+
+    def _follow_runaway(self, now: float) -> None:
+        """The controller's runaway monitor: its safe action once per FAILSAFE (hold: ALT_HOLD, surface: SURFACE, at once;
+        neutral: neutral sticks, then on_stale, in _tx); the configured mode back once it holds or tracks again."""
+        if not self._controller_fresh(now):
+            return
+        mode = self._controller.get("mode")
+        if mode != "FAILSAFE":
+            self._runaway_acted = False
+        action = self._runaway_action(now)
+        why = f"controller FAILSAFE ({_short(self._controller.get('reason'), 120)}): safe action {action}"
+        if action is not None and not self._runaway_acted:
+            if action == "neutral":
+                self._runaway_acted = True
+                self._event(f"{why}: neutral sticks, then on_stale ({self.cfg.on_stale}) after {self.cfg.stale_action_after_s:g} s")
+            elif self._start_runaway(SAFE_ACTIONS[action], why, True):
+                self._runaway_acted = True
+        elif (mode in ("HOLD", "ACTIVE") and self._runaway_mode is not None and self.vehicle_armed
+              and self.vehicle_mode != MODES[self.cfg.mode]):
+            if self._start_runaway(self.cfg.mode, f"controller {mode} again after the runaway ({self._runaway_mode})", False):
+                self._runaway_mode = None
+
+    def _start_runaway(self, mode: str, why: str, runaway: bool) -> bool:
+        """A mode change in its own thread (not the sender's); False while the previous one is still under way."""
+        if self._runaway_thread is not None and self._runaway_thread.is_alive():
+            return False
+        self._runaway_thread = threading.Thread(target=self._mode_action, args=(mode, why, runaway), daemon=True)
+        self._runaway_thread.start()
+        return True
+
+    def _mode_action(self, mode: str, why: str, runaway: bool) -> str:
+        """An ArduSub mode for the controller's runaway (or back to the configured one), confirmed by COMMAND_ACK."""
+        with self._command_lock:
+            if not self.vehicle_armed:
+                text, ok = f"{why}: the vehicle is disarmed, nothing to do (mode {mode})", False
+            else:
+                ok, what = self._transact(self.mav.MAV_CMD_DO_SET_MODE, (1, MODES[mode]), f"mode {mode}", ACTION_TRIES,
+                                          ACK_TIMEOUT_S)
+                text = f"{why}: {what}"
+        if runaway:
+            if ok:
+                self._runaway_mode = mode
+            self.failsafe = f"bridge: {text}"
+        self._event(text, logging.WARNING if runaway else logging.INFO)
+        self._changed.set()
+        return text
 
     # ------------------------------------------------------------------ commands
 
@@ -615,6 +812,10 @@ class Bridge:
                 text = f"{why}: the vehicle is disarmed, nothing to do ({action})"
                 self._event(text)
                 return text
+            elif action == "disarm" and not self.armed_by_phtrack:
+                text = f"{why}: the vehicle was not armed by phtrack (another GCS's), not disarmed"
+                self._event(text)
+                return text
             elif action == "disarm":
                 text = f"{why}: " + self._transact(mav.MAV_CMD_COMPONENT_ARM_DISARM, (0,), "disarm", tries, timeout)[1]
             else:
@@ -652,8 +853,11 @@ class Bridge:
                 if on and not self._sticks_neutral(ARM_NEUTRAL_TIMEOUT_S):
                     self._event(f"arming: RC_CHANNELS did not show neutral sticks within {ARM_NEUTRAL_TIMEOUT_S:g} s; trying anyway")
                 elif on and self.other_pilot is not None:
-                    # the channels show what this bridge sends: what was seen was a value left over (ArduSub keeps
-                    # the last override, e.g. of a bridge killed with FS_PILOT_INPUT 0); a live pilot shows again
+                    live = self._pilot_live()
+                    if live is not None:
+                        return False, f"another pilot is on the sticks ({live}): not armed"
+                    # the channels show what this bridge sends and nobody overwrites its marker: what was seen was a value
+                    # left over (ArduSub keeps the last override, e.g. of a bridge killed with FS_PILOT_INPUT 0)
                     self._event("other pilot: the channels are neutral now, as sent for arming")
                     self.other_pilot = None
                 steps = [(mav.MAV_CMD_DO_SET_MODE, (1, MODES[self.cfg.mode]), f"mode {self.cfg.mode}")] if on else []
@@ -674,13 +878,38 @@ class Bridge:
         if on:
             self._armed_at = time.monotonic()
             self.failsafe = None
+            self._runaway_mode = None  # the configured mode is set
+        elif self.armed_by_phtrack:
+            self._event("vehicle disarmed at the controller's request: no longer armed by phtrack")
+        self.armed_by_phtrack = on
         self.publish_status()  # before the reply: the controller's next tick sees the vehicle as it is
         return True, f"vehicle {'armed in ' + self.cfg.mode if on else 'disarmed'}"
+
+    def _pilot_live(self) -> str | None:
+        """Arming with another pilot flagged: the marker (written by the neutral sticks sent for arming) overwritten, or
+        kept for PROBE_ARM_QUIET_S after RC_CHANNELS first showed it: what was seen, or None (nobody writes now).
+        With command = "manual" the bridge's own MANUAL_CONTROL sets channel 7: no probe, None."""
+        if self.cfg.command != "rc":
+            return None
+        t0 = self._plant_t
+        deadline = time.monotonic() + SENT_WINDOW_S + PROBE_ARM_QUIET_S + 0.1
+        seen_at = None
+        while time.monotonic() < deadline:
+            if self._ch7_foreign_t > t0:
+                return self.other_pilot or "channel 7 overwritten"
+            if self._ch7 == PROBE_US and self._ch7_seen:
+                seen_at = seen_at or time.monotonic()
+                if time.monotonic() - seen_at >= PROBE_ARM_QUIET_S:
+                    return None
+            time.sleep(0.01)
+        return None
 
     def _accepted(self, command: int, params: tuple) -> None:
         """An accepted arm/disarm or mode change is the vehicle's new state now (its next HEARTBEAT can be 1 s away)."""
         if command == self.mav.MAV_CMD_COMPONENT_ARM_DISARM:
             self.vehicle_armed = params[0] == 1
+            if not self.vehicle_armed:
+                self._not_phtracks("disarmed by this bridge")
         elif command == self.mav.MAV_CMD_DO_SET_MODE:
             self.vehicle_mode = int(params[1])
         self._changed.set()
@@ -714,11 +943,34 @@ class Bridge:
     # ------------------------------------------------------------------ run
 
     def _on_status(self, sample) -> None:
+        """The controller's status (phtrack/<v>/status): its mode, reason and runaway safe action, and when it came."""
         try:
-            self.controller_mode = bus.decode_map(sample.payload.to_bytes()).get("mode")
-            self._controller_t = time.monotonic()
+            st = bus.decode_map(sample.payload.to_bytes())
         except bus.BusError:
-            pass
+            return
+        now = time.monotonic()
+        if math.isfinite(self._controller_t):
+            self._controller_periods.append(now - self._controller_t)
+        fields = {k: st.get(k) if isinstance(st.get(k), str) else None for k in ("mode", "reason", "safe_action")}
+        if fields["mode"] != self._controller.get("mode") or not self._controller_fresh(now):
+            self._changed.set()
+        self._controller, self._controller_t = fields, now
+
+    def controller_timeout(self) -> float:
+        """How old the controller's status may be: CONTROLLER_PERIODS of its period (the median of the last intervals) and
+        the slack (0.8 s at the shipped 5 Hz)."""
+        p = self._controller_periods
+        period = statistics.median(p) if p else CONTROLLER_FIRST_PERIOD_S
+        return CONTROLLER_PERIODS * period + CONTROLLER_SLACK_S
+
+    def _controller_fresh(self, now: float) -> bool:
+        return now - self._controller_t <= self.controller_timeout()
+
+    @property
+    def controller_mode(self) -> str | None:
+        """The controller's mode from its fresh status; None when it is unknown (no status, or a stale one: a dead
+        controller)."""
+        return self._controller.get("mode") if self._controller_fresh(time.monotonic()) else None
 
     def status(self) -> dict:
         now = time.monotonic()
@@ -733,7 +985,8 @@ class Bridge:
                 "nav_age_ms": percentiles(list(self.nav_ages)),
                 "rates_hz": {k: received_rate(list(v), now) for k, v in self.rates.items()},
                 "commands_fresh": now - self.pwm_rx <= self.cfg.command_timeout_s, "pilot_input": self.policy.phase,
-                "events": self.events[-5:], "controller_mode": self.controller_mode, "rejected": dict(self.rejected),
+                "events": self.events[-5:], "controller_mode": self.controller_mode,
+                "armed_by_phtrack": self.armed_by_phtrack and self.vehicle_armed, "rejected": dict(self.rejected),
                 "realtime": self.realtime}
 
     def publish_status(self) -> dict:
@@ -744,7 +997,7 @@ class Bridge:
 
     @staticmethod
     def _signature(st: dict) -> tuple:
-        return st["vehicle_alive"], st["vehicle_armed"], st["vehicle_mode"], st["other_pilot"] is None
+        return st["vehicle_alive"], st["vehicle_armed"], st["vehicle_mode"], st["other_pilot"] is None, st["controller_mode"]
 
     def _exit(self) -> None:
         """Clean exit: neutral sticks, then on_exit confirmed by COMMAND_ACK within a bound; never the last command left."""
@@ -752,6 +1005,10 @@ class Bridge:
         self.tx_thread.join(1.0)
         if time.monotonic() - self.vehicle_hb > self.cfg.heartbeat_timeout_s:
             log.warning("exiting without a vehicle: nothing sent")
+            return
+        if self.policy.phase == "silent" and self.vehicle_armed and not self.armed_by_phtrack:
+            self._event("bridge exiting: the vehicle is armed, not by phtrack, and phtrack sends nothing: left alone")
+            self.publish_status()
             return
         if self.policy.phase != "silent" or self.vehicle_armed:
             for _ in range(10):  # 0.2 s of neutral at 50 Hz

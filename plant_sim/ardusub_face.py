@@ -38,6 +38,9 @@ SYSID = 1  # SYSID_THISMAV
 COMPID = 1
 COMPANION_COMPID = 100
 LOOP_HZ = 400.0  # ArduSub's main loop rate (SCHED_LOOP_RATE)
+FIFTY_HZ_EVERY = 8  # rc_loop and fifty_hz_loop (the pilot-input failsafe) run every 8th loop (ArduSub/Sub.cpp scheduler table)
+FORCE_REBOOT = 20190226  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param6 that reboots an armed vehicle (GCS_Common.cpp)
+CH_CAM_PAN, CH_CAM_TILT = 6, 7  # 0-based: RC7 (MOUNT1_YAW), RC8 (MOUNT1_PITCH), ArduSub/radio.cpp init_rc_in
 REBOOT_DOWN_S = 1.5  # links closed this long during a reboot
 MODE_NAMES = {v: k for k, v in MODES.items()}
 POSITION_MODES = (MODES["GUIDED"], MODES["POSHOLD"])  # Mode::requires_GPS(): refused before the EKF has an origin
@@ -222,16 +225,19 @@ def thruster_forces(pwms, thrusters, signs) -> tuple[float, ...]:
     return tuple(out)
 
 
-def manual_control_channels(x: int, y: int, z: int, r: int, gain: float, thr_gain: float = 1.0) -> dict[int, int]:
+def manual_control_channels(x: int, y: int, z: int, r: int, gain: float, thr_gain: float = 1.0, s: int = 0,
+                            t: int = 0) -> dict[int, int]:
     """ArduSub/joystick.cpp transform_manual_control_to_rc_override (no buttons, no trims, no
-    input hold): 0-based channel -> override PWM, each constrained to 1100-1900."""
+    input hold): 0-based channel -> override PWM for channels 1-8, each constrained to 1100-1900.
+    Pitch and roll are the extension axes s and t about 1500 (0 when the GCS does not send them);
+    camera pan and tilt (channels 7, 8) are set to 1500 by every message."""
     rpy = 0.4 * gain  # -1000..1000 -> -400..400 us times the gain
     thr = 0.8 * gain * thr_gain
     thr_base = RC_TRIM - 500 * thr
     c = clamp_pwm  # constrain_int16 of a float truncates
-    return {CH_PITCH: RC_TRIM, CH_ROLL: RC_TRIM, CH_THROTTLE: c(z * thr + thr_base), CH_YAW: c(r * rpy + RC_TRIM),
+    return {CH_PITCH: c(s + RC_TRIM), CH_ROLL: c(t + RC_TRIM), CH_THROTTLE: c(z * thr + thr_base), CH_YAW: c(r * rpy + RC_TRIM),
             CH_FORWARD: c(x * rpy + RC_TRIM), CH_LATERAL: c(y * rpy + RC_TRIM),
-            6: RC_TRIM, 7: RC_TRIM, 8: RC_MIN, 9: RC_MIN, 10: RC_MIN}  # camera pan, tilt, lights 1, 2, video switch
+            CH_CAM_PAN: RC_TRIM, CH_CAM_TILT: RC_TRIM}
 
 
 def arming_check(radio_in) -> str | None:
@@ -372,9 +378,12 @@ class ArduSubFace:
             self.t0 = now
             self.armed = False
             self.mode = MODES["MANUAL"]
+            # Sub::init_rc_in overrides channels 1-8 to 1500 at boot (no receiver: radio_in keeps them)
             self.radio_in = [RC_TRIM] * 8 + [0] * 8
-            self.ovr_value = [0] * 16
-            self.ovr_time = [-math.inf] * 16
+            self.ovr_value = [RC_TRIM] * 8 + [0] * 8
+            self.ovr_time = [now] * 8 + [-math.inf] * 8
+            self.new_overrides = False  # RC_Channels::has_new_overrides: read_input updates radio_in only then
+            self.loops = 0
             self.last_pilot_input = now  # failsafe.last_pilot_input_ms starts at 0 = boot
             self.gcs_last_seen: float | None = None
             self.fs_pilot = False
@@ -415,19 +424,24 @@ class ArduSubFace:
         return mav.MAV_RESULT_ACCEPTED
 
     def _neutral_controls(self, now: float) -> None:
-        """Sub::set_neutral_controls: channels 1-6 overridden to 1500."""
+        """Sub::set_neutral_controls: radio_in of channels 1-6 set to their trim, 1500 (the overrides are left as they are:
+        the next RC read after a new override applies the active ones again)."""
         for ch in range(6):
-            self._set_override(ch, RC_TRIM, now)
+            self.radio_in[ch] = RC_TRIM
 
     def _set_override(self, ch: int, value: int, now: float) -> None:
-        """RC_Channel::set_override: the time always, the value unless UINT16_MAX."""
+        """RC_Channel::set_override: the time always, the value unless UINT16_MAX; radio_in changes at the next rc_loop."""
         self.ovr_time[ch] = now
         if value != 65535:
             self.ovr_value[ch] = value
-        self._rc_update(now)
+        self.new_overrides = True
 
     def _rc_update(self, now: float) -> None:
-        """RC_Channel::update with no receiver: an active override sets radio_in; else radio_in is KEPT."""
+        """Sub::rc_loop -> RC_Channels::read_input (50 Hz), no receiver: nothing unless a new override came; then
+        RC_Channel::update on every channel: an active override sets radio_in, else radio_in is KEPT."""
+        if not self.new_overrides:
+            return
+        self.new_overrides = False
         timeout = self.p["RC_OVERRIDE_TIME"]
         for ch in range(16):
             v = self.ovr_value[ch]
@@ -463,7 +477,8 @@ class ArduSubFace:
                         self._set_override(ch, 0 if v == 65534 else v, now)
                 self.gcs_last_seen = now  # GCS_MAVLINK::handle_rc_channels_override
             elif kind == "MANUAL_CONTROL" and gcs and m.target == SYSID:
-                chans = manual_control_channels(m.x, m.y, m.z, m.r, self.p["JS_GAIN_DEFAULT"], self.p["JS_THR_GAIN"])
+                chans = manual_control_channels(m.x, m.y, m.z, m.r, self.p["JS_GAIN_DEFAULT"], self.p["JS_THR_GAIN"],
+                                                getattr(m, "s", 0), getattr(m, "t", 0))
                 for ch, v in chans.items():
                     self._set_override(ch, v, now)
                 self.last_pilot_input = now
@@ -495,12 +510,12 @@ class ArduSubFace:
             if self.p["SIM_PREARM_FAIL"]:
                 self.statustext(mav.MAV_SEVERITY_CRITICAL, f"PreArm: {self.p['SIM_PREARM_FAIL']}")
                 return ack(mav.MAV_RESULT_FAILED)
-            self._rc_update(now)
-            why = arming_check(self.radio_in)
+            why = arming_check(self.radio_in)  # radio_in as the last rc_loop read it
             if why:
                 self.statustext(mav.MAV_SEVERITY_CRITICAL, why)
                 return ack(mav.MAV_RESULT_FAILED)
             self.armed = True
+            self.statustext(mav.MAV_SEVERITY_INFO, "Arming motors")  # AP_Arming::send_arm_disarm_statustext
             self.hold = None
             self.heading_hold = None
             self.depth_hold = None
@@ -519,10 +534,12 @@ class ArduSubFace:
             link.next[msg_id] = now
             return ack(mav.MAV_RESULT_ACCEPTED)
         if m.command == mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
-            if int(m.param1) != 1:
+            # GCS_MAVLINK::handle_preflight_reboot: refused when armed unless forced (param6 = 20190226, COMMAND_INT y),
+            # then param1 must be 1 (reboot) or 3 (to the bootloader: here a reboot too)
+            if self.armed and m.param6 != FORCE_REBOOT:
+                return ack(mav.MAV_RESULT_FAILED)
+            if m.param1 not in (1.0, 3.0):
                 return ack(mav.MAV_RESULT_UNSUPPORTED)
-            if self.armed:
-                return ack(mav.MAV_RESULT_FAILED)  # GCS_MAVLINK::handle_preflight_reboot: refuse when armed
             ack(mav.MAV_RESULT_ACCEPTED)
             self._reboot_at = now + 0.2  # ArduPilot delays 200 ms after the ACK
             return None
@@ -549,8 +566,11 @@ class ArduSubFace:
                 _, x = self.state_fn()
                 self.history.append((now, tuple(x)))
                 with self._lock:
-                    self._rc_update(now)
-                    self._failsafes(now)
+                    self.loops += 1
+                    if self.loops % FIFTY_HZ_EVERY == 0:  # rc_loop, then fifty_hz_loop's pilot-input failsafe
+                        self._rc_update(now)
+                        self._pilot_failsafe(now)
+                    self._gcs_failsafe(now)
                     self._motors(now, x)
                 for link in self.links:
                     self._telemetry(link, now)
@@ -574,8 +594,8 @@ class ArduSubFace:
         self.links = [Link(u, self) for u in self.urls]
         log.info("ArduSub face on %s again (reboot %d)", ", ".join(self.urls), self.reboots)
 
-    def _failsafes(self, now: float) -> None:
-        # Sub::failsafe_pilot_input_check (no armed check in the firmware either)
+    def _pilot_failsafe(self, now: float) -> None:
+        # Sub::failsafe_pilot_input_check, 50 Hz (no armed check in the firmware either)
         if self.p["FS_PILOT_INPUT"] == 0:
             self.fs_pilot = False
         elif now - self.last_pilot_input < self.p["FS_PILOT_TIMEOUT"]:
@@ -586,6 +606,8 @@ class ArduSubFace:
             self._neutral_controls(now)
             if self.p["FS_PILOT_INPUT"] == 2:
                 self._disarm()
+
+    def _gcs_failsafe(self, now: float) -> None:
         # Sub::failsafe_gcs_check
         if self.p["FS_GCS_ENABLE"] == 0 or self.gcs_last_seen is None:
             return
@@ -709,14 +731,18 @@ class ArduSubFace:
             nxt = link.next[msg_id] + period  # keep the asked rate on a 2.5 ms tick
             link.next[msg_id] = nxt if nxt > now else now + period
             if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
-                base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
-                if self.mode in POSITION_MODES:
-                    base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
-                if self.armed:
-                    base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
-                state = (mav.MAV_STATE_CRITICAL if (self.fs_pilot or self.fs_gcs) else
-                         mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY)
-                link.send(m.heartbeat_send, mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, state)
+                # the state read under the vehicle's lock, the way the firmware's single loop reads it: a heartbeat cannot
+                # say disarmed after the COMMAND_ACK of an arm on the same link (handle() changes state, then ACKs)
+                with self._lock:
+                    base = (mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+                            | mav.MAV_MODE_FLAG_STABILIZE_ENABLED)
+                    if self.mode in POSITION_MODES:
+                        base |= mav.MAV_MODE_FLAG_GUIDED_ENABLED
+                    if self.armed:
+                        base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+                    state = (mav.MAV_STATE_CRITICAL if (self.fs_pilot or self.fs_gcs) else
+                             mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY)
+                    link.send(m.heartbeat_send, mav.MAV_TYPE_SUBMARINE, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, base, self.mode, state)
             elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
                 link.send(m.sys_status_send, 0, 0, 0, 500, 16000, -1, -1, 0, 0, 0, 0, 0, 0)
             elif msg_id == mav.MAVLINK_MSG_ID_ATTITUDE:

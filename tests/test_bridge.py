@@ -23,7 +23,7 @@ import tomllib
 
 import pytest
 
-from clients.ardusub import (NEUTRAL8, OverridePolicy, foreign_channel, low_rates, manual_control_channels, manual_control_for,
+from clients.ardusub import (MODES, NEUTRAL8, OverridePolicy, foreign_channel, low_rates, manual_control_channels, manual_control_for,
                              percentiles)
 from clients.bridge import load_bridge
 from clients.launch import ROOT, Process, configure, controller, free_port, wait_for
@@ -58,6 +58,15 @@ class Link:
 
     def ask(self, msg_id: int, hz: float):
         self.send("command_long", 1, 1, self.mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+
+    def command(self, cmd: int, *params: float, timeout: float = 5.0) -> tuple[float, int]:
+        """COMMAND_LONG to the vehicle: (time of its COMMAND_ACK, result)."""
+        t0 = time.monotonic()
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send("command_long", 1, 1, cmd, 0, *p)
+        t, m = wait_for(lambda: next(((t, m) for t, m in self.of("COMMAND_ACK", t0) if m.command == cmd), None), timeout,
+                        f"COMMAND_ACK {cmd}")
+        return t, m.result
 
     def _run(self):
         next_hb = next_manual = 0.0
@@ -170,6 +179,15 @@ def channels(m) -> tuple:
     return tuple(getattr(m, f"chan{i}_raw") for i in range(1, 9))
 
 
+def sticks(m) -> tuple:
+    """Channels 1-6 and 8: channel 7 carries the bridge's marker (clients/bridge.py, another pilot)."""
+    c = channels(m)
+    return c[:6] + c[7:]
+
+
+NEUTRAL_STICKS = NEUTRAL8[:6] + NEUTRAL8[7:]
+
+
 def off_neutral(m) -> bool:
     return any(abs(v - 1500) > 5 for v in channels(m)[3:6])
 
@@ -265,8 +283,12 @@ def test_daemon_killed_neutral_then_action_then_no_pilot_input(make_chain, comma
     c.arm_and_drive()
     t_kill = time.monotonic()
     c.daemon.proc.kill()
+    # bridge/status: the controller unknown once its status is a few periods old (it said ACTIVE 4.4 s on the real SITL)
+    t_unknown = wait_for(lambda: next((t for t, s in c.bridge_status if t > t_kill and s["controller_mode"] is None), None), 3,
+                         "controller_mode unknown in bridge/status")
+    assert t_unknown - t_kill < 1.2, t_unknown - t_kill
     # neutral sticks at once (commands stale after 0.3 s)
-    t_neutral = wait_for(lambda: next((t for t, m in link.of("RC_CHANNELS", t_kill) if channels(m) == NEUTRAL8), None), 3,
+    t_neutral = wait_for(lambda: next((t for t, m in link.of("RC_CHANNELS", t_kill) if sticks(m) == NEUTRAL_STICKS), None), 3,
                          "neutral channels")
     assert t_neutral - t_kill < 0.3 + 0.2
     # then, 1 s later, the action, confirmed by COMMAND_ACK
@@ -287,7 +309,8 @@ def test_daemon_killed_neutral_then_action_then_no_pilot_input(make_chain, comma
     # and no pilot input after that: the face's own pilot-input failsafe fires 1 s (FS_PILOT_TIMEOUT) after the last
     t_fs = wait_for(lambda: next((t for t, x in link.texts(t_kill) if "Lost manual control" in x), None), 4, "Lost manual control")
     assert t_fs - t_act < 1.0 + 0.5
-    print(f"\n[{command}, {action}] daemon SIGKILL: neutral after {t_neutral - t_kill:.2f} s, {action} (ACK) after "
+    print(f"\n[{command}, {action}] daemon SIGKILL: controller unknown after {t_unknown - t_kill:.2f} s, "
+          f"neutral after {t_neutral - t_kill:.2f} s, {action} (ACK) after "
           f"{t_act - t_kill:.2f} s, face 'Lost manual control' {t_fs - t_act:.2f} s later (no pilot input)")
 
 
@@ -297,12 +320,12 @@ def test_bridge_sigterm_neutral_then_disarm(make_chain):
     c.arm_and_drive()
     t_term = time.monotonic()
     c.bridge.proc.terminate()
-    t_neutral = wait_for(lambda: next((t for t, m in link.of("RC_CHANNELS", t_term) if channels(m) == NEUTRAL8), None), 2,
+    t_neutral = wait_for(lambda: next((t for t, m in link.of("RC_CHANNELS", t_term) if sticks(m) == NEUTRAL_STICKS), None), 2,
                          "neutral channels")
     t_disarm = wait_for(lambda: next((t for t, x in link.texts(t_term) if "Disarming motors" in x), None), 4, "the disarm")
     assert t_neutral < t_disarm < t_term + 1.0
     # neutral from the first neutral sample on: the last command is never left applied
-    assert all(channels(m) == NEUTRAL8 for _, m in link.of("RC_CHANNELS", t_neutral))
+    assert all(sticks(m) == NEUTRAL_STICKS for _, m in link.of("RC_CHANNELS", t_neutral))
     assert c.bridge.proc.wait(5) == 0
     assert time.monotonic() - t_term < 3.5
     print(f"\nbridge SIGTERM: neutral after {t_neutral - t_term:.2f} s, disarmed after {t_disarm - t_term:.2f} s")
@@ -376,6 +399,64 @@ def test_second_gcs_manual_control_is_another_pilot(make_chain):
     print(f"\nsecond GCS MANUAL_CONTROL: other_pilot after {t_seen - t0:.2f} s: {s['other_pilot']}")
     c.link.manual = None
     wait_for(lambda: c.b()["other_pilot"] is None, 3, "other_pilot cleared")
+
+
+def test_an_arm_by_another_gcs_is_left_alone_while_phtrack_is_idle(make_chain):
+    """Issue 22: the controller in STANDBY, another GCS's GUIDED arm was disarmed by the bridge 0.24 s later on the
+    real SITL. The bridge disarms only what it armed, and only when its controller asks. FS_PILOT_INPUT 0: nobody sends
+    pilot input here, and ArduSub's own pilot-input failsafe must not be what disarms the vehicle."""
+    c = make_chain(face_params=("FS_PILOT_INPUT=0",))
+    link = c.open_link(sysid=255)  # QGroundControl beside phtrack (MAV_GCS_SYSID, as the bridge)
+    mav = link.mav
+    assert c.status[-1][1]["mode"] == "STANDBY"
+
+    def armed_by_the_other_gcs(mode: str) -> float:
+        assert link.command(mav.MAV_CMD_DO_SET_MODE, 1, MODES[mode])[1] == mav.MAV_RESULT_ACCEPTED
+        t_arm, result = link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        assert result == mav.MAV_RESULT_ACCEPTED
+        wait_for(lambda: any(t > t_arm and s["vehicle_armed"] for t, s in c.bridge_status), 3, "the bridge to see it armed")
+        time.sleep(3.0)  # an observation window: nothing may disarm it (the bridge did at 0.24 s)
+        hb = link.of("HEARTBEAT", t_arm + 0.05)
+        assert len(hb) >= 2 and all(armed(m) and m.custom_mode == MODES[mode] for _, m in hb), [(armed(m), m.custom_mode) for _, m in hb]
+        assert not any("disarming" in e for t, s in c.bridge_status if t > t_arm for e in s["events"])
+        assert c.b()["vehicle_armed"] and c.b()["controller_mode"] == "STANDBY"
+        return t_arm
+
+    armed_by_the_other_gcs("GUIDED")
+    assert link.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 0)[1] == mav.MAV_RESULT_ACCEPTED
+    # the operator's arm makes the vehicle phtrack's (MANUAL), and the controller's disarm disarms it
+    r = c.cli("arm")
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert c.b()["vehicle_armed"] and c.b()["vehicle_mode_name"] == "MANUAL"
+    r = c.cli("disarm")
+    assert r.returncode == 0, r.stdout + r.stderr
+    wait_for(lambda: not c.b()["vehicle_armed"], 5, "the vehicle disarmed at the controller's request")
+    # idle again: another GCS's arm (MANUAL this time) is still theirs
+    armed_by_the_other_gcs("MANUAL")
+
+
+def test_a_centred_pilot_is_seen_for_as_long_as_it_sends(make_chain):
+    """Issue 22: a centred 25 Hz MANUAL_CONTROL beside the driving controller was seen after 0.21 s on the real SITL and
+    forgotten 1.0 s later, while it went on for 10 s (the bridge, silent for the other pilot, then expected neutral:
+    what a centred joystick gives)."""
+    c = make_chain()
+    link = c.open_link(sysid=255)
+    c.arm_and_drive()
+    t0 = time.monotonic()
+    link.manual = (0, 0, 500, 0, 25.0)
+    t_seen, s = wait_for(lambda: next(((t, s) for t, s in c.bridge_status if t > t0 and s["other_pilot"]), None), 3, "other_pilot")
+    assert t_seen - t0 < 0.3, t_seen - t0
+    time.sleep(5.0)  # an observation window: the pilot goes on sending, centred
+    t_off = time.monotonic()
+    link.manual = None
+    during = [s for t, s in c.bridge_status if t_seen <= t <= t_off]
+    gaps = [s["t"] for s in during if not s["other_pilot"]]
+    assert len(during) >= 10 and not gaps, f"other_pilot cleared while the pilot was there, at {gaps}"
+    assert c.status[-1][1]["mode"] == "FAILSAFE" and "another pilot" in c.status[-1][1]["reason"]
+    t_gone = wait_for(lambda: next((t for t, s in c.bridge_status if t > t_off and not s["other_pilot"]), None), 3,
+                      "other_pilot cleared once the pilot is gone")
+    print(f"\ncentred MANUAL_CONTROL at 25 Hz: other_pilot after {t_seen - t0:.2f} s, kept {t_off - t_seen:.1f} s while it "
+          f"was sent, cleared {t_gone - t_off:.2f} s after the last one: {s['other_pilot']}")
 
 
 def test_telemetry_below_the_asked_rate_is_asked_again(make_chain):
