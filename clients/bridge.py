@@ -52,6 +52,14 @@ RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) pilot input; ArduSub's own safety stays
   3 s) act. ArduSub keeps the last override values after RC_OVERRIDE_TIME: the bridge's last
   values are always neutral, throttle (channel 3) included: on every stop a buoyant vehicle rises (no heave thrust),
   the usual ROV failsafe.
+- The controller's runaway monitor (its FAILSAFE "runaway: ..." with `safe_action` in its status): "hold" puts ArduSub in
+  ALT_HOLD (the firmware's own depth and heading hold) at once, "surface" in SURFACE, each once per runaway (per FAILSAFE),
+  confirmed by COMMAND_ACK (3 tries, 1 s each; the refusal and ArduSub's STATUSTEXT reported), an event and `failsafe` in
+  bridge/status, nothing done to a disarmed vehicle; the vehicle then in a mode not the bridge's, the controller's neutral
+  FAILSAFE commands go out as neutral sticks (ArduSub's pilot-input failsafe kept quiet). "neutral": as for stale
+  commands, neutral sticks, then `on_stale` after `stale_action_after_s`, then silence. The controller armed again
+  (HOLD or ACTIVE after an operator's arm): the configured mode again, as arming sets it (the arm through
+  bridge/control does it; a HOLD/ACTIVE seen with the vehicle still in the runaway's mode does it too).
 - Clean exit (SIGTERM, SIGINT): neutral sticks (0.2 s), then `on_exit` (the same choices;
   default "disarm", skipped for a vehicle phtrack did not arm) confirmed by COMMAND_ACK within 2 s, then exit: the last
   command is never left applied. A vehicle another GCS armed, to which the bridge sends nothing, is left alone. Killed (SIGKILL): ArduSub keeps the last command until its pilot-input

@@ -459,6 +459,169 @@ def test_a_centred_pilot_is_seen_for_as_long_as_it_sends(make_chain):
           f"was sent, cleared {t_gone - t_off:.2f} s after the last one: {s['other_pilot']}")
 
 
+def test_after_a_forced_reboot_while_holding_an_arm_re_arms_and_the_controller_holds_again(make_chain):
+    """Issue 22: a forced reboot while holding (ArduSub refuses an unforced one while armed) left the daemon in FAILSAFE
+    for good on the real SITL. The bridge reconnects and asks for telemetry again; once nav is back (the EKF origin 2 s
+    after boot here, ~40 s on the SITL) the daemon's FAILSAFE is the vehicle's (disarmed), and `setpoint arm` makes the
+    bridge re-arm it in MANUAL and the controller hold again."""
+    c = make_chain(face_params=("SIM_EKF_ORIGIN_S=2",))
+    link = c.open_link(sysid=254)  # another GCS: ArduPilot takes commands from any
+    mav = link.mav
+    r = c.cli("arm")
+    assert r.returncode == 0, r.stdout + r.stderr
+    wait_for(lambda: c.status[-1][1]["mode"] == "HOLD" and c.b()["vehicle_armed"], 5, "holding, armed")
+    assert link.command(mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1)[1] == mav.MAV_RESULT_FAILED  # refused while armed
+    t0 = time.time()
+    assert link.command(mav.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1, 0, 0, 0, 0, 20190226)[1] == mav.MAV_RESULT_ACCEPTED
+    fs = wait_for(lambda: first(c.status, lambda s: s["mode"] == "FAILSAFE", t0), 5, "the daemon in FAILSAFE")
+    back = wait_for(lambda: first(c.bridge_status, lambda s: s["vehicle_alive"] and not s["vehicle_armed"]
+                                  and any("rebooted" in e or "heartbeat back" in e for e in s["events"]), t0), 15,
+                    "the bridge reconnected to the rebooted vehicle")
+    assert not back["armed_by_phtrack"]
+    nav = wait_for(lambda: first(c.status, lambda s: s["nav_rate_hz"] > 40, back["t"] + 2.0), 15, "nav back at 50 Hz")
+    ready = wait_for(lambda: first(c.status, lambda s: s["mode"] == "FAILSAFE" and "disarmed" in s["reason"], nav["t"]), 5,
+                     "the daemon's FAILSAFE the vehicle's: disarmed")
+    t_arm = time.time()
+    r = c.cli("arm")
+    assert r.returncode == 0 and "-> HOLD" in r.stdout, r.stdout + r.stderr
+    hold = wait_for(lambda: first(c.status, lambda s: s["mode"] == "HOLD", t_arm), 5, "the controller holding again")
+    b = wait_for(lambda: first(c.bridge_status, lambda s: s["vehicle_armed"] and s["vehicle_mode_name"] == "MANUAL", t_arm), 5,
+                 "the vehicle re-armed in MANUAL")
+    assert b["armed_by_phtrack"]
+    time.sleep(2.0)  # an observation window: it stays held and armed
+    assert c.status[-1][1]["mode"] == "HOLD" and c.b()["vehicle_armed"], (c.status[-1][1]["reason"], c.b()["events"])
+    print(f"\nforced reboot while holding: daemon FAILSAFE after {fs['t'] - fs['since_s'] - t0:.2f} s ({fs['reason']}); bridge "
+          f"back {back['t'] - t0:.2f} s; nav at 50 Hz {nav['t'] - t0:.2f} s; FAILSAFE '{ready['reason']}' "
+          f"{ready['t'] - t0:.2f} s; arm -> HOLD {hold['t'] - t_arm:.2f} s after the arm, vehicle armed in MANUAL "
+          f"{b['t'] - t_arm:.2f} s")
+
+
+class Runaway:
+    """Bridge and face, and this test as the controller: it publishes the controller's status (phtrack/<v>/status, 5 Hz)
+    and commands (cmd/rc, 50 Hz, neutral) over Zenoh, and asks bridge/control as the daemon does."""
+
+    def __init__(self, tmp_path, name):
+        self.keys = bus.Keys(name)
+        self.bp, self.mp, self.mp2 = free_port(), free_port(), free_port()
+        sim_cfg = configure(ROOT / "configs/sim.bluerov2.toml", tmp_path, name, free_port(), (free_port(),))
+        self.plant = Process(["sim", "--mavlink", f"tcpin:127.0.0.1:{self.mp}", "--mavlink", f"tcpin:127.0.0.1:{self.mp2}",
+                              "--config", str(sim_cfg)])
+        bridge_cfg = configure(ROOT / "configs/bridge.toml", tmp_path, name, self.bp, (free_port(),))
+        self.bridge = Process(["bridge", "--mavlink", f"tcp:127.0.0.1:{self.mp}", "--config", str(bridge_cfg)])
+        self.session = open_session(ZenohConfig(listen=(), connect=(f"tcp/127.0.0.1:{self.bp}",), config_file=None))
+        self.bridge_status: list = []
+        self.session.declare_subscriber(self.keys.bridge_status, lambda s: self.bridge_status.append(
+            (time.monotonic(), bus.decode_map(s.payload.to_bytes()))))
+        self.pub_status = self.session.declare_publisher(self.keys.status)
+        self.pub_rc = self.session.declare_publisher(self.keys.cmd_rc)
+        self.seq = 0
+        self.mode, self.reason, self.safe_action = "HOLD", "armed: holding position", None
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+        self.link = None
+        wait_for(lambda: self.bridge_status and self.bridge_status[-1][1]["vehicle_alive"], 60, "the bridge and the face")
+        self.link = Link(self.mp2, 254)
+        wait_for(lambda: self.link.of("HEARTBEAT"), 10, "the face's heartbeat on its second link")
+        self.link.ask(self.link.mav.MAVLINK_MSG_ID_RC_CHANNELS, 50.0)
+
+    def _env(self):
+        self.seq += 1
+        return bus.Envelope("runaway-test", self.seq, time.time())
+
+    def _run(self):
+        k = 0
+        while not self.stop.is_set():
+            mode = self.mode
+            self.pub_rc.put(bus.encode_rc(self._env(), (1500,) * 8, mode))
+            if k % 10 == 0:
+                e = self._env()
+                self.pub_status.put(bus.pack({**bus.envelope(e.src, e.seq, e.t), "mode": mode, "reason": self.reason,
+                                              "safe_action": self.safe_action if mode == "FAILSAFE" else None}))
+            k += 1
+            time.sleep(0.02)
+
+    def set(self, mode, reason, safe_action=None):
+        self.mode, self.reason, self.safe_action = mode, reason, safe_action
+
+    def arm(self):
+        e = self._env()
+        replies = list(self.session.get(self.keys.bridge_control, payload=bus.pack({**bus.envelope(e.src, e.seq, e.t), "cmd": "arm"}),
+                                        timeout=8.0))
+        m = bus.decode_map(replies[0].ok.payload.to_bytes())
+        assert m["ok"], m
+        return m
+
+    def b(self):
+        return self.bridge_status[-1][1]
+
+    def mode_seen(self, name, since):
+        """The first bridge status from `since` with the vehicle in mode `name`, by the vehicle's own heartbeat too."""
+        _, s = wait_for(lambda: next(((t, s) for t, s in self.bridge_status if t > since and s["vehicle_mode_name"] == name), None),
+                        3, f"the vehicle in {name}")
+        wait_for(lambda: any(m.custom_mode == MODES[name] for _, m in self.link.of("HEARTBEAT", since)), 3, f"{name} in its heartbeat")
+        return s
+
+    def events_since(self, since, text):
+        return [ln for ln in list(self.bridge.lines) if text in ln and log_time(ln) >= since]
+
+    def close(self):
+        self.stop.set()
+        self.thread.join(2)
+        if self.link is not None:
+            self.link.close()
+        for p in (self.bridge, self.plant):
+            p.stop()
+        self.session.close()
+
+
+@pytest.fixture
+def runaway(tmp_path, request):
+    r = Runaway(tmp_path, f"r{abs(hash(request.node.name)) % 10**7}")
+    yield r
+    r.close()
+
+
+def test_a_runaway_safe_action_hold_surface_or_neutral_through_the_bridge(runaway):
+    """The controller's runaway monitor (issue 22) goes FAILSAFE "runaway: ..." with status safe_action: "hold" puts ArduSub
+    in ALT_HOLD at once, "surface" in SURFACE, each once per runaway and acknowledged; the controller armed again (HOLD) puts
+    it back in MANUAL; "neutral" is neutral sticks, then on_stale (disarm) after stale_action_after_s (1 s)."""
+    r = runaway
+    r.arm()
+    r.mode_seen("MANUAL", time.monotonic() - 1.0)
+    assert r.b()["vehicle_armed"] and r.b()["armed_by_phtrack"]
+    figures = []
+    for action, mode in (("hold", "ALT_HOLD"), ("surface", "SURFACE")):
+        t0, w0 = time.monotonic(), time.time()
+        r.set("FAILSAFE", "runaway: saturated for 3 s without a break", action)
+        s = r.mode_seen(mode, t0)
+        t_mode = next(t for t, st in r.bridge_status if t > t0 and st["vehicle_mode_name"] == mode)
+        assert t_mode - t0 < 0.6, t_mode - t0  # a status period (0.2 s) and the ACK
+        want = f"safe action {action}: mode {mode}: accepted (COMMAND_ACK)"
+        wait_for(lambda: r.events_since(w0, want), 2, "the action's event")
+        assert want in (r.b()["failsafe"] or "")
+        time.sleep(1.5)  # FAILSAFE goes on: the action stays taken once
+        assert len(r.events_since(w0, "safe action")) == 1, r.events_since(w0, "safe action")
+        assert r.b()["vehicle_armed"] and r.b()["vehicle_mode_name"] == mode  # neutral sticks keep ArduSub's failsafe quiet
+        # the controller armed again: by the operator's arm through the bridge (surface) or the controller's HOLD seen (hold)
+        t1 = time.monotonic()
+        if action == "surface":
+            r.arm()
+        r.set("HOLD", "armed: holding position")
+        r.mode_seen("MANUAL", t1)
+        t_back = next(t for t, st in r.bridge_status if t > t1 and st["vehicle_mode_name"] == "MANUAL")
+        figures.append(f"{action}: {mode} after {t_mode - t0:.2f} s, MANUAL {t_back - t1:.2f} s after HOLD")
+    t0 = time.monotonic()
+    r.set("FAILSAFE", "runaway: 1.2 m from the goal, 1.0 m farther than its closest for 1 s", "neutral")
+    t_neutral = wait_for(lambda: next((t for t, m in r.link.of("RC_CHANNELS", t0) if sticks(m) == NEUTRAL_STICKS), None), 3,
+                         "neutral sticks")
+    t_off = wait_for(lambda: next((t for t, s in r.bridge_status if t > t0 and not s["vehicle_armed"]), None), 5, "disarmed (on_stale)")
+    assert 1.0 - 0.1 < t_off - t0 < 1.0 + 0.8, t_off - t0
+    assert "controller runaway: safe action neutral: disarm: accepted" in r.b()["failsafe"], r.b()["failsafe"]
+    figures.append(f"neutral: neutral sticks after {t_neutral - t0:.2f} s, disarmed (on_stale) after {t_off - t0:.2f} s")
+    print("\nrunaway safe actions through the bridge: " + "; ".join(figures))
+
+
 def test_telemetry_below_the_asked_rate_is_asked_again(make_chain):
     # no LOCAL_POSITION_NED for the first 3 s after boot (no EKF origin): the rate over 2 s is below 80 % of 50 Hz
     c = make_chain(face_params=("SIM_EKF_ORIGIN_S=3",))
