@@ -3,6 +3,8 @@
     flock /tmp/sitl.lock .venv/bin/python -m bench.sitl_compare sitl --instance 0 --out /tmp/sitl.json
     flock /tmp/sitl.lock .venv/bin/python -m bench.sitl_compare face --out /tmp/face.json
     .venv/bin/python -m bench.sitl_compare report /tmp/sitl.json /tmp/face.json
+    (--model vectored: the 3-DOF frame and configs/sim.ardusub_sitl.toml, the horizontal steps at the surface, where
+    the firmware's vehicle floats and the face's 3-DOF plant has no depth)
 
 `sitl` starts the real firmware (`../shared/ardusub-sitl/run.sh OUTDIR vectored_6dof INSTANCE`), `face` starts
 `phtrack sim --config configs/sim.ardusub_sitl_4dof.toml --mavlink ... --mavlink ...` (its own Zenoh ports). Both are
@@ -36,7 +38,8 @@ from clients.launch import ROOT, configure, free_port
 
 SITL_DIR = Path(os.environ.get("SITL_DIR", "/work/sitl"))
 RUN_SH = Path(os.environ.get("SITL_RUN", "/work/shared/ardusub-sitl/run.sh"))
-SIM_CONFIG = ROOT / "configs" / "sim.ardusub_sitl_4dof.toml"
+SIM_CONFIG = {"vectored_6dof": ROOT / "configs" / "sim.ardusub_sitl_4dof.toml",
+              "vectored": ROOT / "configs" / "sim.ardusub_sitl.toml"}
 GCS_SYSID, OBSERVER_SYSID = 255, 250
 CH = {"throttle": 2, "yaw": 3, "forward": 4, "lateral": 5}  # 0-based RC channels (ArduSub: 3, 4, 5, 6)
 MANUAL = 19
@@ -175,6 +178,34 @@ class Vehicle:
         self.obs.close()
 
 
+def fly_surface(v: Vehicle, float_s: float) -> None:
+    """The 3-DOF frame: the horizontal steps at the surface, the throttle neutral (SIM_Submarine's horizontal physics
+    does not depend on depth; the vectored frame's forward/vertical coupling limit is 1 at neutral throttle)."""
+    deadline = time.monotonic() + 180.0
+    while "LOCAL_POSITION_NED" not in v.last:
+        if time.monotonic() > deadline:
+            raise SystemExit("no LOCAL_POSITION_NED in 180 s")
+        v.ask_rates()
+        time.sleep(2.0)
+    v.ask_rates()
+    v.event("float")
+    time.sleep(float_s)
+    v.arm()
+    v.event("armed")
+    time.sleep(2.0)
+    for name, stick, pwm, on, off in STEPS:
+        if stick == "throttle":
+            continue
+        v.event(f"{name} on")
+        v.rc[CH[stick]] = pwm
+        time.sleep(on)
+        v.rc[CH[stick]] = 1500
+        v.event(f"{name} off")
+        time.sleep(off)
+    v.disarm()
+    v.event("end")
+
+
 def fly(v: Vehicle, float_s: float) -> None:
     deadline = time.monotonic() + 180.0
     while v.depth() is None:  # no LOCAL_POSITION_NED before the EKF has an origin (~40 s on the firmware)
@@ -221,17 +252,17 @@ def fly(v: Vehicle, float_s: float) -> None:
     v.event("end")
 
 
-def run(target: str, instance: int, out: Path, float_s: float) -> None:
+def run(target: str, instance: int, out: Path, float_s: float, model: str = "vectored_6dof") -> None:
     log = open(out.with_suffix(".log"), "w")
     if target == "sitl":
         base = 5760 + 10 * instance
-        proc = subprocess.Popen(["bash", str(RUN_SH), str(SITL_DIR), "vectored_6dof", str(instance)], stdout=log,
+        proc = subprocess.Popen(["bash", str(RUN_SH), str(SITL_DIR), model, str(instance)], stdout=log,
                                 stderr=subprocess.STDOUT, start_new_session=True)
         gcs_url, obs_url = f"tcp:127.0.0.1:{base}", f"tcp:127.0.0.1:{base + 3}"
         time.sleep(3.0)
     else:
         p1, p2 = free_port(), free_port()
-        cfg = configure(SIM_CONFIG, out.parent, f"cmp{p1}", free_port(), (free_port(),))
+        cfg = configure(SIM_CONFIG[model], out.parent, f"cmp{p1}", free_port(), (free_port(),))
         proc = subprocess.Popen([str(ROOT / ".venv/bin/phtrack"), "sim", "--config", str(cfg), "--mavlink",
                                  f"tcpin:127.0.0.1:{p1}", "--mavlink", f"tcpin:127.0.0.1:{p2}"], stdout=log,
                                 stderr=subprocess.STDOUT, start_new_session=True, cwd=ROOT)
@@ -240,11 +271,11 @@ def run(target: str, instance: int, out: Path, float_s: float) -> None:
     v = None
     try:
         v = Vehicle(gcs_url, obs_url, target == "sitl")
-        fly(v, float_s)
+        (fly if model == "vectored_6dof" else fly_surface)(v, float_s)
     finally:
         if v is not None:
             v.close()
-            out.write_text(json.dumps({"target": target, "events": v.events, "log": v.log}))
+            out.write_text(json.dumps({"target": target, "model": model, "events": v.events, "log": v.log}))
         os.killpg(proc.pid, 15)
         proc.wait(timeout=10)
 
@@ -300,8 +331,8 @@ def series(rec: dict, source: str):
     return sorted(out, key=lambda p: p[0])
 
 
-def event_time(rec: dict, name: str) -> float:
-    return next(t for t, n in rec["events"] if n == name)
+def event_time(rec: dict, name: str) -> float | None:
+    return next((t for t, n in rec["events"] if n == name), None)
 
 
 def _crossing(pts, t_on: float, base: float, rise: float, level: float) -> float | None:
@@ -327,6 +358,8 @@ def step_figures(rec: dict, source: str) -> dict:
     for name, stick, pwm, on, _ in STEPS:
         t_on = event_time(rec, f"{name} on")
         t_off = event_time(rec, f"{name} off")
+        if t_on is None or t_off is None:  # not flown (the 3-DOF frame has no heave steps)
+            continue
         pts = [(t, s[stick]) for t, s in data if stick in s and t_on <= t <= t_off]
         if len(pts) < 10:
             continue
@@ -401,13 +434,14 @@ def main(argv=None) -> int:
         p.add_argument("--instance", type=int, default=0)
         p.add_argument("--out", type=Path, required=True)
         p.add_argument("--float-s", type=float, default=20.0, help="s at the surface before arming")
+        p.add_argument("--model", choices=tuple(SIM_CONFIG), default="vectored_6dof")
     r = sub.add_parser("report")
     r.add_argument("paths", nargs="+", type=Path)
     a = ap.parse_args(argv)
     if a.what == "report":
         report(a.paths)
     else:
-        run(a.what, a.instance, a.out, a.float_s)
+        run(a.what, a.instance, a.out, a.float_s, a.model)
     return 0
 
 
