@@ -137,9 +137,7 @@ class CoreState:
     saturated_t0: float = math.inf  # when the current run of saturated ticks began
     runaway: bool = False  # in FAILSAFE because the runaway monitor tripped: only an operator's arm ends it
     safe_action: str | None = None  # the runaway's [runaway] action while in that FAILSAFE (the bridge acts on it)
-    away_goal: tuple | None = None  # what away_min is measured to: the goal, or "reference" for streamed references
-    away_min: float = math.inf  # the least distance to it since it was set, m
-    away_t0: float = math.inf  # since when the vehicle has been away_m beyond away_min
+    away_t0: float = math.inf  # since when the vehicle has been away_m farther from the goal than its reference
     fast_t0: float = math.inf  # since when it has been faster than the runaway's speed limits
 
 
@@ -438,36 +436,41 @@ def _too_fast(nu, env: Envelope, f: float) -> str | None:
 def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> CoreState:
     """The runaway monitor ([runaway]): the last line of defence, whatever the model, the gains and the certificate.
 
-    While ACTIVE or HOLD: faster than the envelope's limits times speed_factor for speed_s; or away_m farther from
-    the goal (the reference, when streamed) than the least distance since it was set, for away_s; or saturated
-    without a break for saturated_s -> FAILSAFE "runaway: ...", latched until an operator's arm, with the [runaway]
-    action as the safe output (status `safe_action`: the bridge sets ArduSub's ALT_HOLD or SURFACE for hold, surface).
+    While ACTIVE or HOLD: faster than the envelope's limits times speed_factor for speed_s; or farther from the goal
+    than the law's reference is by more than away_m (from the reference itself, when streamed) for away_s; or
+    saturated without a break for saturated_s -> FAILSAFE "runaway: ...", latched until an operator's arm, with the
+    [runaway] action as the safe output (status `safe_action`: the bridge sets ArduSub's ALT_HOLD or SURFACE for
+    hold, surface). The reference never moves away from the goal but to take up a vehicle that has stopped going
+    away (_replanned), and brakes when the vehicle does: a vehicle behind it in distance to the goal is going away
+    (past the goal, pushed off, or circling it), not slowing down for a new goal.
     """
     rc, nav, now = cfg.runaway, inp.nav, inp.now
     if rc is None or nav is None or s.mode not in modes.ARMED:
         return s
     fast = _too_fast(nav.nu, cfg.envelope, rc.speed_factor)
     fast_t0 = (now if s.fast_t0 == math.inf else s.fast_t0) if fast else math.inf
-    key = "reference" if s.source == "reference" else s.goal
-    target = (s.ref.pos if s.ref is not None else nav.eta) if key == "reference" else (s.goal or nav.eta)
-    d = _distance(nav.eta, target)
-    away_min = d if key != s.away_goal else min(s.away_min, d)
-    away = d > away_min + rc.away_m
+    ref = s.ref.pos if s.ref is not None else nav.eta
+    if s.source == "reference":
+        behind = _distance(nav.eta, ref)
+    else:
+        goal = s.goal or nav.eta
+        behind = _distance(nav.eta, goal) - _distance(ref, goal)
+    away = behind > rc.away_m
     away_t0 = (now if s.away_t0 == math.inf else s.away_t0) if away else math.inf
-    if (fast_t0, away_min, away_t0) != (s.fast_t0, s.away_min, s.away_t0) or key != s.away_goal:
-        s = replace(s, fast_t0=fast_t0, away_goal=key, away_min=away_min, away_t0=away_t0)
+    if fast_t0 != s.fast_t0 or away_t0 != s.away_t0:
+        s = replace(s, fast_t0=fast_t0, away_t0=away_t0)
     why = None
     if fast and now - fast_t0 >= rc.speed_s:
         why = f"runaway: {fast} for {rc.speed_s:g} s"
     elif away and now - away_t0 >= rc.away_s:
-        why = (f"runaway: {d:.1f} m from the {'reference' if key == 'reference' else 'goal'}, {d - away_min:.1f} m farther "
-               f"than its closest, for {rc.away_s:g} s")
+        why = (f"runaway: {behind:.2f} m from the reference" if s.source == "reference" else
+               f"runaway: {behind:.2f} m farther from the goal than the reference") + f" for {rc.away_s:g} s"
     elif rc.saturated_s > 0.0 and s.saturated_run > 0 and now - s.saturated_t0 >= rc.saturated_s:
         why = f"runaway: saturated for {rc.saturated_s:g} s without a break"
     if why is None:
         return s
     s = _enter(s, "runaway", now, nav, transitions, why=why)
-    return replace(s, runaway=True, safe_action=rc.action, fast_t0=math.inf, away_t0=math.inf, away_goal=None)
+    return replace(s, runaway=True, safe_action=rc.action, fast_t0=math.inf, away_t0=math.inf)
 
 
 def _extrapolated(sp: ReferenceSample, age: float) -> RefState:

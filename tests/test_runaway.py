@@ -1,0 +1,189 @@
+"""Never a runaway (issue 22): the reference cannot run away, and the runaway monitor is the last line of defence.
+
+On the whole ArduSub chain in one process (plant_sim.ardusub_loop: the daemon's own tick, the face's MANUAL mixing
+and thrust curve, the plant), with ArduSub SITL's own vehicle (configs/vehicles/ardusub_sitl_4dof.toml): the shipped
+BlueROV2 gains with the paper's drag term ran 256 m past a 10 m goal on a real SITL. Pure: no bus, no process.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from plant_sim.ardusub_loop import Chain, chain_for, fly
+from plant_sim.config import load_sim
+from service import modes
+from service.bus import Envelope, Nav
+from service.config import load_daemon
+from service.core import Inputs, initial_state, make_core_config, tick
+from service.watchdog import Freshness
+
+from conftest import ROOT
+
+BLUEROV2 = ROOT / "configs" / "controller.bluerov2_4dof.toml"
+SITL_SIM = ROOT / "configs" / "sim.ardusub_sitl_4dof.toml"
+BLUEROV2_SIM = ROOT / "configs" / "sim.bluerov2_4dof.toml"
+DIAGONAL = (7.07, 7.07, 10.0, math.radians(90.0))  # issue 22's goto 7.07 7.07 90 at 10 m
+
+
+@pytest.fixture(scope="module")
+def bluerov2():
+    return load_daemon(BLUEROV2)
+
+
+@pytest.fixture(scope="module")
+def sitl():
+    return load_sim(SITL_SIM)
+
+
+def _with(cfg, drag_at: str | None = None, runaway: bool = True):
+    """The controller file with another drag term, or without the runaway monitor."""
+    ctl = cfg.controller
+    if drag_at is not None:
+        ctl = dataclasses.replace(ctl, gains=dataclasses.replace(ctl.gains, drag_at=drag_at))
+    return dataclasses.replace(cfg, controller=ctl, runaway=cfg.runaway if runaway else None)
+
+
+def _speed(f) -> np.ndarray:
+    return np.hypot(f.x[:, 4], f.x[:, 5])
+
+
+def _dist(f, goal) -> np.ndarray:
+    return np.sqrt((f.x[:, 0] - goal[0]) ** 2 + (f.x[:, 1] - goal[1]) ** 2 + (f.x[:, 2] - goal[2]) ** 2)
+
+
+def test_the_papers_drag_term_never_settles_on_the_sitl_vehicle_without_the_monitor(bluerov2, sitl):
+    """What issue 22 found: the BlueROV2 file's drag (141 u|u|) on a vehicle with 48 u|u| (in 10.5 kg): the measured
+    drag term pushes along the motion above ~1 m/s. With the old anti-windup (the reference put at the vehicle) that
+    was a steady run at 1.7 m/s, 254 m past the goal on the real SITL (1.71 m/s, 41 m out after 40 s on this chain
+    at c434801). With the governor it circles the goal at up to 1.7 m/s, saturated, and never arrives."""
+    f = fly(_with(bluerov2, "measured", runaway=False), sitl.vehicle, chain_for(sitl, step_hz=500.0), (0, 0, 10, 0),
+            [(1.0, DIAGONAL)], 40.0)
+    late = f.t > 20.0
+    assert _speed(f)[late].max() > 1.3 and f.saturated[late].mean() > 0.3
+    assert _dist(f, DIAGONAL)[late].max() > 0.5 and {m for t, m in zip(f.t, f.modes) if t > 1.5} == {modes.ACTIVE}
+
+
+def test_the_monitor_stops_it_within_3_s(bluerov2, sitl):
+    f = fly(_with(bluerov2, "measured"), sitl.vehicle, chain_for(sitl, step_hz=500.0), (0, 0, 10, 0),
+            [(1.0, DIAGONAL)], 12.0)
+    t = f.first(modes.FAILSAFE)
+    assert t is not None and t - 1.0 < 3.0, t
+    assert f.reasons[-1].startswith("runaway: speed"), f.reasons[-1]
+    assert _speed(f)[-1] < 0.2  # neutral: the vehicle's own drag stopped it
+    assert f.modes[-1] == modes.FAILSAFE  # latched: nav is fine, yet it does not recover by itself
+
+
+def test_with_the_drag_term_at_the_reference_it_arrives(bluerov2, sitl):
+    f = fly(_with(bluerov2, "reference"), sitl.vehicle, chain_for(sitl, step_hz=500.0), (0, 0, 10, 0),
+            [(1.0, DIAGONAL)], 30.0)
+    assert f.first(modes.FAILSAFE) is None
+    d = _dist(f, DIAGONAL)
+    assert d[-1] < 0.05 and abs(math.remainder(f.x[-1, 3] - DIAGONAL[3], 2 * math.pi)) < math.radians(1.0)
+    path = np.sum(np.hypot(np.diff(f.x[:, 0]), np.diff(f.x[:, 1])))
+    assert path < 1.2 * math.hypot(DIAGONAL[0], DIAGONAL[1]), path
+
+
+def test_an_operators_arm_takes_a_runaway_back(bluerov2, sitl):
+    """Latched until an arm: then HOLD where it is, z3 from zero."""
+    cfg = _with(bluerov2, "measured")
+    f = fly(cfg, sitl.vehicle, chain_for(sitl, step_hz=500.0), (0, 0, 10, 0), [(1.0, DIAGONAL)], 6.0)
+    assert f.modes[-1] == modes.FAILSAFE
+    core = make_core_config(cfg)
+    s = dataclasses.replace(initial_state(core), mode=modes.FAILSAFE, reason="runaway: test", runaway=True,
+                            safe_action="neutral", z3=(1.0, 2.0, 3.0, 0.1))
+    nav = Nav(Envelope("t", 1, 10.0), (3.0, 4.0, 10.0, 0.5), (0.0,) * 4)
+    inp = Inputs(10.0, nav, Freshness(10.0, 5.0), None, 0.0, Freshness(), ((1, "arm"),), False, 50.0, None, None, 1)
+    s, out = tick(s, inp, core)
+    assert s.mode == modes.HOLD and out.replies[0][1] and s.z3 == (0.0,) * 4 and not s.runaway
+    assert s.goal == nav.eta
+    inp = Inputs(10.005, nav, Freshness(10.0, 5.0), None, 0.0, Freshness(), (), False, 50.0, None, None, 1)
+    s2, _ = tick(dataclasses.replace(s, mode=modes.FAILSAFE, reason="runaway: test", runaway=True), inp, core)
+    assert s2.mode == modes.FAILSAFE, "without an arm it stays"
+
+
+# ----------------------------------------------------------------------------- the property test
+# Random cases from a fixed seed, flown two at a time (one per core): each flight is deterministic, so where it runs
+# changes nothing, and a failure names its case.
+
+_CACHE: dict = {}
+
+
+def _load(path):
+    if path not in _CACHE:
+        _CACHE[path] = load_daemon(path) if "controller" in str(path) else load_sim(path)
+    return _CACHE[path]
+
+
+def _settled_or_safe(goal):
+    """A stop condition: FAILSAFE for 3 s, or within 2 cm and 1 cm/s of the goal for 3 s."""
+    state = {"since": None}
+
+    def stop(t, x, mode):
+        done = mode == modes.FAILSAFE or (math.dist(x[:3], goal[:3]) < 0.02 and math.hypot(*x[4:7]) < 0.01)
+        if not done:
+            state["since"] = None
+            return False
+        state["since"] = t if state["since"] is None else state["since"]
+        return t - state["since"] >= 3.0
+    return stop
+
+
+def fly_case(case) -> dict:
+    """One flight: (controller, sim, start, setpoints, t_end, chain changes) -> what the judges need."""
+    controller, sim_path, start, setpoints, t_end, changes = case
+    cfg, sim = _load(controller), _load(sim_path)
+    f = fly(cfg, sim.vehicle, chain_for(sim, step_hz=500.0, **changes), start, setpoints, t_end,
+            stop=_settled_or_safe(setpoints[-1][1]))
+    return {"t": f.t, "x": f.x, "modes": f.modes, "reasons": f.reasons, "saturated": f.saturated,
+            "failsafe_t": f.first(modes.FAILSAFE), "case": case}
+
+
+def fly_all(cases) -> list[dict]:
+    import multiprocessing
+
+    with multiprocessing.get_context("spawn").Pool(2) as pool:  # spawn: no fork of a process with Zenoh threads
+        return pool.map(fly_case, cases, chunksize=1)
+
+
+def _random_cases(n: int, seed: int) -> list:
+    rng = np.random.default_rng(seed)
+    cases = []
+    for _ in range(n):
+        goal = (rng.uniform(-12, 12), rng.uniform(-12, 12), rng.uniform(2.0, 14.0), math.radians(rng.uniform(-180, 180)))
+        gain, drag, thrust = math.exp(rng.uniform(math.log(0.25), math.log(8.0))), rng.uniform(0.1, 3.0), rng.uniform(0.25, 1.0)
+        start = (0.0, 0.0, 8.0, rng.uniform(-180, 180))
+        cases.append((BLUEROV2, BLUEROV2_SIM, start, [(0.5, goal)], 60.0,
+                      {"mass_scale": 1.0 / gain, "damping_scale": drag, "thrust_scale": thrust, "thruster_tau_s": 0.02}))
+    return cases
+
+
+def test_the_distance_to_the_goal_eventually_decreases_or_the_daemon_failed_safe():
+    """Random goals (translation and heading change together, any direction), a plant gain of 0.25x-8x (the vehicle's
+    mass 1/gain of the file's), drag 0.1x-3x of the file's and thrust limits down to a quarter, with the shipped
+    BlueROV2 gains: each run ends at the goal, or still closing on it, or with the daemon in FAILSAFE (a runaway).
+    Never going away while ACTIVE."""
+    bad = []
+    for r in fly_all(_random_cases(16, seed=22)):
+        why = _judge(r)
+        if why:
+            bad.append((why, r["case"][2:]))
+    assert not bad, bad
+
+
+def _judge(r) -> str | None:
+    """Why a flight is neither arriving nor safe, or None."""
+    goal = r["case"][3][-1][1]
+    t, x = r["t"], r["x"]
+    d = np.sqrt((x[:, 0] - goal[0]) ** 2 + (x[:, 1] - goal[1]) ** 2 + (x[:, 2] - goal[2]) ** 2)
+    if r["modes"][-1] == modes.FAILSAFE:
+        return None if r["reasons"][-1].startswith("runaway") else f"FAILSAFE {r['reasons'][-1]}"
+    if r["modes"][-1] != modes.ACTIVE:
+        return f"{r['modes'][-1]} {r['reasons'][-1]}"
+    if d[-1] < 0.05:
+        return None
+    last, before = d[t > t[-1] - 5.0], d[(t > t[-1] - 10.0) & (t <= t[-1] - 5.0)]
+    return None if last.max() < before.min() else f"ACTIVE, not closing: {d[-1]:.3f} m, last 5 s max {last.max():.3f}"
