@@ -189,7 +189,8 @@ class OverridePolicy:
         return self, None, False
 
 
-def foreign_channel(seen, stamp: float, sent, window_s: float = 0.2, tol_us: int = 2, idle=NEUTRAL8):
+def foreign_channel(seen, stamp: float, sent, window_s: float = 0.2, tol_us: int = 2, idle=NEUTRAL8,
+                    received: float | None = None):
     """The first of channels 1-8 on RC_CHANNELS that this bridge did not send, or None.
 
     seen: the channel values (chan1_raw...); stamp: when the vehicle sampled them, on the local
@@ -198,9 +199,13 @@ def foreign_channel(seen, stamp: float, sent, window_s: float = 0.2, tol_us: int
     last one before those (ArduSub keeps the last override); when nothing was sent in that
     window, `idle` is also expected (neutral: the bridge always ends with neutral). 0 and UINT16_MAX
     (no value, or a channel the caller checks otherwise) are skipped, in `seen` and in what was sent.
+    `received` (the sample's local arrival): the window runs to it, not only to `stamp`: the sample was
+    taken before it arrived, and a stamp mapped from the vehicle's clock can be early (a SITL's
+    time_boot_ms falls behind the wall in host stalls; BootClock follows a slow clock at 200 ppm only).
     Returns (channel number, value seen, nearest value expected).
     """
-    in_window = [c for t, c in sent if stamp - window_s <= t <= stamp + 0.02]
+    end = max(stamp, received if received is not None else stamp)
+    in_window = [c for t, c in sent if stamp - window_s <= t <= end + 0.02]
     before = [c for t, c in sent if t < stamp - window_s][-1:]
     cands = in_window + before + ([] if in_window else [idle])
     for i, v in enumerate(tuple(seen)[:8]):

@@ -528,7 +528,8 @@ class Bridge:
             marker = self._marker(seen[PROBE_CH], stamp, now)
             idle = NEUTRAL8[:PROBE_CH] + (RC_IGNORE,) + NEUTRAL8[PROBE_CH + 1:]
         # channel 7 is the marker's (below); the others against what was sent
-        f = foreign_channel(seen[:PROBE_CH] + (RC_IGNORE,) + seen[PROBE_CH + 1:], stamp, sent, SENT_WINDOW_S, idle=idle)
+        f = foreign_channel(seen[:PROBE_CH] + (RC_IGNORE,) + seen[PROBE_CH + 1:], stamp, sent, SENT_WINDOW_S, idle=idle,
+                            received=now)
         f = f or marker
         if f is not None:
             ch, v, want = f
@@ -916,7 +917,9 @@ class Bridge:
         """An accepted arm/disarm or mode change is the vehicle's new state now (its next HEARTBEAT can be 1 s away)."""
         if command == self.mav.MAV_CMD_COMPONENT_ARM_DISARM:
             self.vehicle_armed = params[0] == 1
-            if not self.vehicle_armed:
+            if self.vehicle_armed:  # only arm() arms: at the controller's request
+                self.armed_by_phtrack = True
+            else:
                 self._not_phtracks("disarmed by this bridge")
         elif command == self.mav.MAV_CMD_DO_SET_MODE:
             self.vehicle_mode = int(params[1])

@@ -39,6 +39,7 @@ COMPID = 1
 COMPANION_COMPID = 100
 LOOP_HZ = 400.0  # ArduSub's main loop rate (SCHED_LOOP_RATE)
 FIFTY_HZ_EVERY = 8  # rc_loop and fifty_hz_loop (the pilot-input failsafe) run every 8th loop (ArduSub/Sub.cpp scheduler table)
+SURFACE_DEPTH_M = 0.10  # SURFACE_DEPTH -10 cm (ArduSub/config.h): shallower than this is at the surface
 FORCE_REBOOT = 20190226  # MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN param6 that reboots an armed vehicle (GCS_Common.cpp)
 CH_CAM_PAN, CH_CAM_TILT = 6, 7  # 0-based: RC7 (MOUNT1_YAW), RC8 (MOUNT1_PITCH), ArduSub/radio.cpp init_rc_in
 REBOOT_DOWN_S = 1.5  # links closed this long during a reboot
@@ -637,8 +638,12 @@ class ArduSubFace:
             return yaw, fwd, lat, thr, roll, pitch  # ModeManual::run: norm_input straight to the motors
         s = state_parts(x)
         cap = self._capacity()
+        if self.mode == MODES["SURFACE"] and s.D < SURFACE_DEPTH_M:
+            # ModeSurface::run: at the surface (Sub::update_surface_and_bottom_detector, depth above SURFACE_DEPTH) ->
+            # ALT_HOLD (ModeReason::SURFACE_COMPLETE), holding depth there; a 3-DOF plant (D = 0) is at the surface at once
+            self._set_mode(MODES["ALT_HOLD"], now)
         if self.mode == MODES["SURFACE"]:  # approximation: it only ascends, at WPNAV_SPEED_UP (2.5 m/s) as a rate demand
-            return 0.0, 0.0, 0.0, self._climb(-2.5, s, cap) if s.D > 0.0 else 0.0, 0.0, 0.0
+            return 0.0, 0.0, 0.0, self._climb(-2.5, s, cap), 0.0, 0.0
         psi, r = s.psi, s.r
         if self.mode in POSITION_MODES:  # approximation: PD position, depth and heading hold
             if self.hold is None:

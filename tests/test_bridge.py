@@ -239,6 +239,13 @@ def test_foreign_channel_allows_latency_and_flags_what_was_not_sent():
     assert foreign_channel((1500,) * 8, 10.05, sent) == (4, 1500, 1550)  # another pilot's neutral sticks
     assert foreign_channel((1500, 1500, 1500, 1500, 1700, 1500, 0, 65535), 20.0, []) == (5, 1700, 1500)  # not sending
     assert foreign_channel((1500,) * 6 + (0, 0), 20.0, []) is None
+    # a stamp mapped early (a SITL clock behind the wall): the newest value sent, before the sample arrived, is expected
+    c = (1500, 1500, 1293, 1500, 1500, 1500, 1500, 1500)
+    sent = [(10.0 + 0.02 * k, (1500, 1500, 1319 - k, 1500, 1500, 1500, 1500, 1500)) for k in range(27)]
+    assert foreign_channel(c, 10.2, sent, 0.5) == (3, 1293, 1309)
+    assert foreign_channel(c, 10.2, sent, 0.5, received=10.55) is None
+    # channel 7 (the bridge's marker, checked apart) skipped where the caller masks it
+    assert foreign_channel((1500,) * 6 + (65535, 1500), 20.0, [(19.9, (1500,) * 6 + (65535, 1500))], 0.5) is None
 
 
 def test_manual_control_round_trips_to_the_channels_arduSub_sets():
@@ -487,7 +494,7 @@ def test_after_a_forced_reboot_while_holding_an_arm_re_arms_and_the_controller_h
     hold = wait_for(lambda: first(c.status, lambda s: s["mode"] == "HOLD", t_arm), 5, "the controller holding again")
     b = wait_for(lambda: first(c.bridge_status, lambda s: s["vehicle_armed"] and s["vehicle_mode_name"] == "MANUAL", t_arm), 5,
                  "the vehicle re-armed in MANUAL")
-    assert b["armed_by_phtrack"]
+    wait_for(lambda: c.b()["armed_by_phtrack"], 3, "armed by phtrack in bridge/status")
     time.sleep(2.0)  # an observation window: it stays held and armed
     assert c.status[-1][1]["mode"] == "HOLD" and c.b()["vehicle_armed"], (c.status[-1][1]["reason"], c.b()["events"])
     print(f"\nforced reboot while holding: daemon FAILSAFE after {fs['t'] - fs['since_s'] - t0:.2f} s ({fs['reason']}); bridge "
@@ -497,16 +504,18 @@ def test_after_a_forced_reboot_while_holding_an_arm_re_arms_and_the_controller_h
 
 
 class Runaway:
-    """Bridge and face, and this test as the controller: it publishes the controller's status (phtrack/<v>/status, 5 Hz)
-    and commands (cmd/rc, 50 Hz, neutral) over Zenoh, and asks bridge/control as the daemon does."""
+    """Bridge and face (ArduSub SITL's vehicle in 4 DOF, configs/sim.ardusub_sitl_4dof.toml: it floats at the surface;
+    started at 5 m depth), and this test as the controller: it publishes the controller's status (phtrack/<v>/status,
+    5 Hz) and commands (cmd/rc, 50 Hz, neutral) over Zenoh, and asks bridge/control as the daemon does."""
 
     def __init__(self, tmp_path, name):
         self.keys = bus.Keys(name)
         self.bp, self.mp, self.mp2 = free_port(), free_port(), free_port()
-        sim_cfg = configure(ROOT / "configs/sim.bluerov2.toml", tmp_path, name, free_port(), (free_port(),))
+        sim_cfg = configure(ROOT / "configs/sim.ardusub_sitl_4dof.toml", tmp_path, name, free_port(), (free_port(),),
+                            **{"sim.start": "[0.0, 0.0, 5.0, 0.0]", "disturbance.current_on_s": "1e6"})
         self.plant = Process(["sim", "--mavlink", f"tcpin:127.0.0.1:{self.mp}", "--mavlink", f"tcpin:127.0.0.1:{self.mp2}",
                               "--config", str(sim_cfg)])
-        bridge_cfg = configure(ROOT / "configs/bridge.toml", tmp_path, name, self.bp, (free_port(),))
+        bridge_cfg = configure(ROOT / "configs/bridge.bluerov2_4dof.toml", tmp_path, name, self.bp, (free_port(),))
         self.bridge = Process(["bridge", "--mavlink", f"tcp:127.0.0.1:{self.mp}", "--config", str(bridge_cfg)])
         self.session = open_session(ZenohConfig(listen=(), connect=(f"tcp/127.0.0.1:{self.bp}",), config_file=None))
         self.bridge_status: list = []
@@ -524,6 +533,7 @@ class Runaway:
         self.link = Link(self.mp2, 254)
         wait_for(lambda: self.link.of("HEARTBEAT"), 10, "the face's heartbeat on its second link")
         self.link.ask(self.link.mav.MAVLINK_MSG_ID_RC_CHANNELS, 50.0)
+        self.link.ask(self.link.mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20.0)
 
     def _env(self):
         self.seq += 1
@@ -562,6 +572,10 @@ class Runaway:
         wait_for(lambda: any(m.custom_mode == MODES[name] for _, m in self.link.of("HEARTBEAT", since)), 3, f"{name} in its heartbeat")
         return s
 
+    def depth(self, since=0.0):
+        """[(t, D)] from LOCAL_POSITION_NED on the second link."""
+        return [(t, m.z) for t, m in self.link.of("LOCAL_POSITION_NED", since)]
+
     def events_since(self, since, text):
         return [ln for ln in list(self.bridge.lines) if text in ln and log_time(ln) >= since]
 
@@ -584,25 +598,38 @@ def runaway(tmp_path, request):
 
 def test_a_runaway_safe_action_hold_surface_or_neutral_through_the_bridge(runaway):
     """The controller's runaway monitor (issue 22) goes FAILSAFE "runaway: ..." with status safe_action: "hold" puts ArduSub
-    in ALT_HOLD at once, "surface" in SURFACE, each once per runaway and acknowledged; the controller armed again (HOLD) puts
-    it back in MANUAL; "neutral" is neutral sticks, then on_stale (disarm) after stale_action_after_s (1 s)."""
+    in ALT_HOLD at once (its depth hold), "surface" in SURFACE (it climbs, and at the surface ArduSub goes on to ALT_HOLD
+    itself), each once per runaway and acknowledged; the controller armed again (HOLD) puts it back in MANUAL; "neutral"
+    is neutral sticks, then on_stale (disarm) after stale_action_after_s (1 s)."""
     r = runaway
     r.arm()
     r.mode_seen("MANUAL", time.monotonic() - 1.0)
-    assert r.b()["vehicle_armed"] and r.b()["armed_by_phtrack"]
+    wait_for(lambda: r.b()["vehicle_armed"] and r.b()["armed_by_phtrack"], 3, "armed by phtrack in bridge/status")
+    wait_for(lambda: r.depth(time.monotonic() - 0.3), 5, "depth on the second link")
     figures = []
     for action, mode in (("hold", "ALT_HOLD"), ("surface", "SURFACE")):
         t0, w0 = time.monotonic(), time.time()
         r.set("FAILSAFE", "runaway: saturated for 3 s without a break", action)
-        s = r.mode_seen(mode, t0)
+        r.mode_seen(mode, t0)
         t_mode = next(t for t, st in r.bridge_status if t > t0 and st["vehicle_mode_name"] == mode)
         assert t_mode - t0 < 0.6, t_mode - t0  # a status period (0.2 s) and the ACK
         want = f"safe action {action}: mode {mode}: accepted (COMMAND_ACK)"
         wait_for(lambda: r.events_since(w0, want), 2, "the action's event")
         assert want in (r.b()["failsafe"] or "")
-        time.sleep(1.5)  # FAILSAFE goes on: the action stays taken once
+        d0 = r.depth(t_mode)[0][1]
+        if action == "hold":
+            time.sleep(2.0)  # FAILSAFE goes on: the action stays taken once, and ALT_HOLD holds the depth
+            d = [z for _, z in r.depth(t_mode + 0.5)]
+            assert d and max(abs(z - d0) for z in d) < 0.1, (d0, min(d), max(d))
+            figures.append(f"hold: ALT_HOLD after {t_mode - t0:.2f} s, depth within {max(abs(z - d0) for z in d) * 100:.1f} cm "
+                           f"of {d0:.2f} m over 1.5 s")
+        else:  # it climbs, and ArduSub goes on to ALT_HOLD at the surface by itself
+            t_top, _ = wait_for(lambda: next(((t, z) for t, z in r.depth(t_mode) if z < 0.1), None), 15, "the vehicle at the surface")
+            r.mode_seen("ALT_HOLD", t_top - 0.1)
+            figures.append(f"surface: SURFACE after {t_mode - t0:.2f} s, from {d0:.2f} m to the surface in {t_top - t_mode:.1f} s, "
+                           "then ALT_HOLD (ArduSub's SURFACE_COMPLETE)")
         assert len(r.events_since(w0, "safe action")) == 1, r.events_since(w0, "safe action")
-        assert r.b()["vehicle_armed"] and r.b()["vehicle_mode_name"] == mode  # neutral sticks keep ArduSub's failsafe quiet
+        assert r.b()["vehicle_armed"]  # neutral sticks keep ArduSub's pilot-input failsafe quiet
         # the controller armed again: by the operator's arm through the bridge (surface) or the controller's HOLD seen (hold)
         t1 = time.monotonic()
         if action == "surface":
@@ -610,7 +637,7 @@ def test_a_runaway_safe_action_hold_surface_or_neutral_through_the_bridge(runawa
         r.set("HOLD", "armed: holding position")
         r.mode_seen("MANUAL", t1)
         t_back = next(t for t, st in r.bridge_status if t > t1 and st["vehicle_mode_name"] == "MANUAL")
-        figures.append(f"{action}: {mode} after {t_mode - t0:.2f} s, MANUAL {t_back - t1:.2f} s after HOLD")
+        figures[-1] += f", MANUAL {t_back - t1:.2f} s after HOLD"
     t0 = time.monotonic()
     r.set("FAILSAFE", "runaway: 1.2 m from the goal, 1.0 m farther than its closest for 1 s", "neutral")
     t_neutral = wait_for(lambda: next((t for t, m in r.link.of("RC_CHANNELS", t0) if sticks(m) == NEUTRAL_STICKS), None), 3,
