@@ -87,31 +87,57 @@ def cmd_law_check(args) -> int:
 
 
 def cmd_stability(args) -> int:
+    import math
+
+    from service.allocation import make_allocator
     from service.config import load_controller, load_vehicle
-    from service.stability import certify
+    from service.stability import Speeds, certify, reach_of
 
     vehicle, ctl = load_vehicle(args.vehicle), load_controller(args.controller)
     rate = args.rate if args.rate is not None else ctl.rate_hz
     delay_s = args.delay_ms / 1e3
     lo, hi = args.gain_range
-    cert = certify(vehicle.model, ctl.gains, rate, delay_s=delay_s, gain_range=(lo, hi), with_delay_margin=True)
+    speed = None
+    if args.speed is not None:
+        heave = (args.speed if args.heave_speed is None else args.heave_speed) if vehicle.n == 4 else 0.0
+        speed = Speeds(horizontal=args.speed, heave=heave, yaw_rate=math.radians(args.yaw_rate_deg))
+    # at speed, a motion the thrusters cannot hold is saturation's, not the linear loop's: left out
+    reach = reach_of(make_allocator(vehicle.thrusters, dof=vehicle.dof)) if speed is not None else None
+    cert = certify(vehicle.model, ctl.gains, rate, delay_s=delay_s, gain_range=(lo, hi), drag_range=args.drag_range,
+                   mass_range=args.mass_range, speed=speed, reach=reach, with_delay_margin=True)
     if args.json:
         print(json.dumps(cert.as_dict()))
     else:
         verdict = "stable" if cert.stable else "UNSTABLE"
         loop = f"{args.delay_ms:g} ms nav delay, plant gain {lo:g}" + ("" if lo == hi else f"-{hi:g}")
+        for what, (a, b) in (("drag", args.drag_range), ("mass", args.mass_range)):
+            if (a, b) != (1.0, 1.0):
+                loop += f", {what} {a:g}" + ("" if a == b else f"-{b:g}")
+        if speed is not None:
+            loop += (f", steady motion up to {speed.horizontal:g} m/s" + (f", heave {speed.heave:g} m/s" if vehicle.n == 4 else "")
+                     + f", yaw {args.yaw_rate_deg:g} deg/s ({ctl.gains.drag_at} drag)")
+        where = f"gain {cert.worst_gain:.3g}"
+        if cert.robust:
+            where += (f", drag {cert.worst_drag:.3g}, mass {cert.worst_mass:.3g}, nu ["
+                      + ", ".join(f"{x:.3g}" for x in cert.worst_motion) + "]")
         none = "none (the continuous-time loop is not stable)" if delay_s == 0.0 else "none (no rate is stable with this delay)"
         fmin = none if cert.min_stable_rate_hz is None else f"{cert.min_stable_rate_hz} Hz"
         print(f"{vehicle.name} with {ctl.path.name}: at {rate:g} Hz, {loop}: worst spectral radius "
-              f"{cert.spectral_radius:.6f} at gain {cert.worst_gain:.3g} ({verdict}, margin {cert.margin:.4f})")
-        print(f"minimum stable rate: {fmin}" + ("" if delay_s == 0.0 and lo == hi == 1.0 else " (same delay and gain range)"))
+              f"{cert.spectral_radius:.6f} at {where} ({verdict}, margin {cert.margin:.4f})")
+        same = "" if delay_s == 0.0 and lo == hi == 1.0 and not cert.robust else (
+            " (same delay and gain range)" if not cert.robust else " (same delay and gain range, at the worst drag, mass and motion)")
+        print(f"minimum stable rate: {fmin}{same}")
         dm = cert.delay_margin_s
         dm_text = "over 1000 ms" if dm is None else "none (unstable without delay)" if dm == 0.0 else f"{dm * 1e3:.1f} ms"
-        print(f"delay margin at {rate:g} Hz (worst gain of the range): {dm_text}")
+        print(f"delay margin at {rate:g} Hz (worst gain of the range{'' if not cert.robust else ', drag, mass and motion'}): "
+              f"{dm_text}")
         if (delay_s, (lo, hi)) != (ctl.nav_delay_s, ctl.plant_gain):
             print(f"note: {ctl.path.name} states nav_delay_s = {ctl.nav_delay_s:g}, plant_gain = "
                   f"[{ctl.plant_gain[0]:g}, {ctl.plant_gain[1]:g}] (the daemon certifies those; "
                   f"--delay-ms and --gain-range set them here)")
+        if (tuple(args.drag_range), tuple(args.mass_range)) != (tuple(ctl.drag_range), tuple(ctl.mass_range)):
+            print(f"note: {ctl.path.name} states drag_range = [{ctl.drag_range[0]:g}, {ctl.drag_range[1]:g}], mass_range = "
+                  f"[{ctl.mass_range[0]:g}, {ctl.mass_range[1]:g}] (--drag-range and --mass-range set them here)")
     return 0 if cert.stable else 1
 
 
@@ -225,6 +251,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="nav (measurement) delay in ms, 0-1000 (default 0)")
     p.add_argument("--gain-range", nargs=2, type=_plant_gain, default=(1.0, 1.0), metavar=("LO", "HI"), action=_GainRange,
                    help="plant gain range certified: delivered / commanded wrench, 0 < LO <= HI <= 10 (default 1 1)")
+    p.add_argument("--drag-range", nargs=2, type=_number_in("drag scale", 0.0, 100.0, lo_open=True), default=(1.0, 1.0),
+                   metavar=("LO", "HI"), action=_GainRange,
+                   help="the vehicle's drag / the file's D(nu), certified: 0 < LO <= HI <= 100 (default 1 1)")
+    p.add_argument("--mass-range", nargs=2, type=_number_in("mass scale", 0.0, 100.0, lo_open=True), default=(1.0, 1.0),
+                   metavar=("LO", "HI"), action=_GainRange,
+                   help="the vehicle's mass matrix / the file's, certified: 0 < LO <= HI <= 100 (default 1 1)")
+    p.add_argument("--speed", type=_number_in("speed", 0.0, 100.0, " m/s"), default=None, metavar="V",
+                   help="also certify steady straight motion up to V m/s in each horizontal direction, with the reference "
+                        "moving with it (default: about rest only)")
+    p.add_argument("--heave-speed", type=_number_in("heave speed", 0.0, 100.0, " m/s"), default=None, metavar="W",
+                   help="with --speed, 4 DOF: steady heave up to W m/s (default V)")
+    p.add_argument("--yaw-rate-deg", type=_number_in("yaw rate", 0.0, 3600.0, " deg/s"), default=0.0, metavar="R",
+                   help="with --speed: steady turns up to R deg/s, on the spot and at V (default 0)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_stability)
 

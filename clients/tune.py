@@ -5,7 +5,8 @@ docs/tuning.md): reads the vehicle file (a shipped one or `phtrack identify`'s),
 noise (a sim file's [nav], or flags), writes a controller TOML from a base file with the
 gains, the reference model's and the envelope's limits, the nav rate, delay and gain range
 it was certified for, checks that file loads as the daemon would load it, and prints the
-report. Exit 0 tuned; 1 the target cannot be met (the reason is printed); 2 bad input.
+report. Exit 0 tuned; 1 the target cannot be met (the reason is printed); 2 bad input, or a
+model no real vehicle has (service.tuning.implausible; --force tunes it anyway).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ import numpy as np
 
 from service import validate
 from service.config import ConfigError, load_daemon, load_vehicle, read_toml
-from service.tuning import NavNoise, TuneError, Tuning, TuneSpec, tune
+from service.stability import SPEED_MARGIN
+from service.tuning import NavNoise, TuneError, Tuning, TuneSpec, implausible, tune
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_BASE = ROOT / "configs" / "controller.toml"
@@ -130,11 +132,16 @@ def controller_toml(base: Path, out: Path, vehicle_path: Path, name: str, t: Tun
     rel = Path(os.path.relpath(vehicle_path.resolve(), out.resolve().parent)).as_posix()
     if rel.startswith("../../"):  # far from the file: say where it is
         rel = vehicle_path.resolve().as_posix()
+    at_speed = ""
+    if t.speed is not None:
+        at_speed = (f",\n# at speed (steady motion up to {t.speed.horizontal:.3g} m/s"
+                    + (f", heave {t.speed.heave:.3g} m/s" if n == 4 else "")
+                    + f", yaw {math.degrees(t.speed.yaw_rate):.3g} deg/s: {spec.speed_margin:g} x the reference's limits)")
     stamp = (f"# The controller daemon for {name}: `phtrack controller --config {out.name}`. Every key is required.\n"
              f"# Written by `{command}`\n# from {base.name}, whose other keys it keeps.\n"
              f"# Gains by `phtrack tune` (service/tuning.py, docs/tuning.md): certified at {spec.nav_rate_hz:g} Hz nav with "
-             f"{spec.delay_s * 1e3:g} ms delay\n# ({spec.delay_factor:g}x that with margin) over plant gain "
-             f"{spec.gain_range[0]:g}-{spec.gain_range[1]:g}; worst spectral radius {t.spectral_radius:.4f}, delay margin "
+             f"{spec.delay_s * 1e3:g} ms delay\n# ({spec.delay_factor:g}x that with margin) over {spec.ranges()}{at_speed}, "
+             f"drag_at = {t.drag_at};\n# worst spectral radius {t.spectral_radius:.4f}, delay margin "
              f"{(t.delay_margin_s or 0) * 1e3:.0f} ms; bandwidth {', '.join(f'{w:.3g}' for w in t.omega)} rad/s.\n")
     text = stamp + text
     ctl = doc.get("controller", {})
@@ -144,13 +151,19 @@ def controller_toml(base: Path, out: Path, vehicle_path: Path, name: str, t: Tun
             ("rate_hz", _num(rate), f"loop rate; the gains need >= {t.min_stable_rate_hz} Hz of nav"),
             ("nav_rate_hz", _num(spec.nav_rate_hz), "the nav rate the gains are certified at"),
             ("nav_delay_s", _num(spec.delay_s), "s, nav age at use plus the command path (certified)"),
-            ("plant_gain", _vec(spec.gain_range), "delivered / commanded wrench: the range certified")):
+            ("plant_gain", _vec(spec.gain_range), "delivered / commanded wrench: the range certified"),
+            ("drag_range", _vec(spec.drag_range), "the vehicle's drag / the file's D(nu): the range certified"
+             + ("" if t.speed is None else " (at speed)")),
+            ("mass_range", _vec(spec.mass_range), "the vehicle's M / the file's: the range certified")):
         text = set_key(text, "controller", key, value, "    # " + note)
     text = set_header_note(text, "gains", "# by phtrack tune: a triple pole at -bandwidth per DOF (docs/tuning.md)")
     for key, value, note in (("K2", g.K2, "m w^2 / 2 (eq 22)"), ("K3", g.K3, "1 / m (eq 22)"),
                              ("D2", g.D2, "w / K2 (eqs 21, 24)"), ("D3", g.D3, "0: z3 integrates the position error (eq 23)")):
         text = set_key(text, "gains", key, _vec(value), "    # " + note)
-    text = set_key(text, "gains.Dd", "linear", _mat(g.Dd.linear), "    # 2 m w")
+    text = set_key(text, "gains", "drag_at", f'"{t.drag_at}"',
+                   "    # eq (19)'s D(nu) nu at the measured nu (the paper) | the reference's nu* (docs/law.md)"
+                   + ("" if t.drag_note is None else ": tune's choice, the measured form is not certified"))
+    text = set_key(text, "gains.Dd", "linear", _mat(g.Dd.linear), "    # 2 m w" + (" - D_linear" if t.drag_at == "reference" else ""))
     text = set_key(text, "gains.Dd", "speed", _mat(np.zeros((n, n))))
     text = set_header_note(text, "reference_model", "# limits by phtrack tune: the fastest goto within the thrust share")
     wd = doc.get("watchdog", {})
@@ -174,8 +187,8 @@ def controller_toml(base: Path, out: Path, vehicle_path: Path, name: str, t: Tun
 
 def report(vehicle, t: Tuning, spec: TuneSpec) -> str:
     dof = vehicle.dof
-    lines = [f"{vehicle.name}: nav {spec.nav_rate_hz:g} Hz, delay {spec.delay_s * 1e3:g} ms, plant gain "
-             f"{spec.gain_range[0]:g}-{spec.gain_range[1]:g}, current {spec.current_m_s:g} m/s",
+    lines = [f"{vehicle.name}: nav {spec.nav_rate_hz:g} Hz, delay {spec.delay_s * 1e3:g} ms, {spec.ranges()}, current "
+             f"{spec.current_m_s:g} m/s" + ("" if not spec.robust else f", drag_at = {t.drag_at}"),
              "| DOF | bandwidth rad/s | closed-loop poles (near rest) | settling 2 % | limited by | K2 | K3 | D2 | D3 | Dd |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for i, d in enumerate(dof):
@@ -184,7 +197,22 @@ def report(vehicle, t: Tuning, spec: TuneSpec) -> str:
                      f"{t.gains.K2[i]:.4g} | {t.gains.K3[i]:.4g} | {t.gains.D2[i]:.4g} | {t.gains.D3[i]:.4g} | "
                      f"{t.gains.Dd.linear[i, i]:.4g} |")
     dm = f"over {t.delay_margin_cap_s * 1e3:.0f} ms" if t.delay_margin_s is None else f"{t.delay_margin_s * 1e3:.0f} ms"
-    lines += [f"certificate: worst spectral radius {t.spectral_radius:.4f} at {spec.nav_rate_hz:g} Hz (gain {t.worst_gain:.3g}); "
+    where = f"gain {t.worst_gain:.3g}"
+    if t.worst_motion is not None:
+        where += (f", drag {t.worst_drag:.3g}, mass {t.worst_mass:.3g}, nu [" + ", ".join(f"{x:.3g}" for x in t.worst_motion)
+                  + "]")
+    if t.drag_note:
+        lines.append(t.drag_note)
+    if t.speed is not None:
+        lines.append(f"certified at speed: steady motion up to {t.speed.horizontal:.3g} m/s"
+                     + (f", heave {t.speed.heave:.3g} m/s" if vehicle.n == 4 else "")
+                     + f", yaw {math.degrees(t.speed.yaw_rate):.3g} deg/s ({spec.speed_margin:g} x the reference's limits"
+                     + ("" if t.speed_factors == (1.0, 1.0, 1.0) else
+                        "; the limits lowered to " + ", ".join(f"{k} {100 * f:.0f} %" for k, f in
+                                                              zip(("horizontal", "heave", "yaw"), t.speed_factors)
+                                                              if f < 1.0) + " of the thrust's, to be certified")
+                     + ")")
+    lines += [f"certificate: worst spectral radius {t.spectral_radius:.4f} at {spec.nav_rate_hz:g} Hz ({where}); "
               f"{t.margin_radius:.5f} at {spec.delay_factor:g} x the delay; minimum stable rate "
               f"{t.min_stable_rate_hz if t.min_stable_rate_hz is not None else 'none'} Hz; delay margin {dm}",
               "command noise per thruster (std, from nav noise): " + ", ".join(
@@ -213,7 +241,11 @@ def as_dict(vehicle, t: Tuning, spec: TuneSpec) -> dict:
             "noise_n": list(t.noise_n), "noise_pct": list(t.noise_pct), "noise_bound_pct": 100 * spec.noise_fraction,
             "reference": {k: getattr(t.reference, k) for k in ("omega", "v_max", "a_max", "r_max", "r_acc_max",
                                                                "heave_v_max", "heave_a_max")},
-            "goto_s": t.goto_s, "turn_s": t.turn_s}
+            "goto_s": t.goto_s, "turn_s": t.turn_s, "drag_at": t.drag_at, "drag_note": t.drag_note,
+            "drag_range": list(spec.drag_range), "mass_range": list(spec.mass_range),
+            "speed": None if t.speed is None else t.speed.as_dict(), "speed_factors": list(t.speed_factors),
+            "worst": {"gain": t.worst_gain, "drag": t.worst_drag, "mass": t.worst_mass,
+                      "motion": None if t.worst_motion is None else list(t.worst_motion)}}
 
 
 # ----------------------------------------------------------------------------- CLI
@@ -232,6 +264,17 @@ def add_parser(sub) -> None:
                    help="nav age at use plus the command path, ms (default 60)")
     p.add_argument("--gain-range", nargs=2, type=_pos("plant gain", 0.0, 10.0), default=(0.5, 2.0), metavar=("LO", "HI"),
                    help="delivered / commanded wrench, 0 < LO <= 1 <= HI <= 10 (default 0.5 2)")
+    p.add_argument("--drag-range", nargs=2, type=_pos("drag scale", 0.0, 100.0), default=(0.1, 3.0), metavar=("LO", "HI"),
+                   help="the vehicle's drag / the file's, certified: 0 < LO <= 1 <= HI (default 0.1 3)")
+    p.add_argument("--mass-range", nargs=2, type=_pos("mass scale", 0.0, 100.0), default=(0.5, 2.0), metavar=("LO", "HI"),
+                   help="the vehicle's mass matrix / the file's, certified: 0 < LO <= 1 <= HI (default 0.5 2)")
+    p.add_argument("--speed-margin", type=_pos("speed margin", 0.0, 10.0, lo_open=False), default=SPEED_MARGIN, metavar="F",
+                   help=f"certify steady motion up to the reference's speed limits times F (default {SPEED_MARGIN:g}; "
+                        "0: about rest only)")
+    p.add_argument("--drag-at", choices=("auto", "measured", "reference"), default="auto",
+                   help="eq (19)'s drag term at the measured nu or the reference's (default auto: measured if it is "
+                        "certified at the full speed limits, else reference)")
+    p.add_argument("--force", action="store_true", help="tune a model outside the plausible bounds anyway")
     p.add_argument("--noise", type=Path, metavar="SIM_TOML", help="take the nav noise from a sim file's [nav]")
     p.add_argument("--position-std", type=_pos("std", 0.0, 100.0, " m", False), metavar="M", help="nav position noise, m")
     p.add_argument("--heading-std-deg", type=_pos("std", 0.0, 90.0, " deg", False), metavar="DEG")
@@ -268,6 +311,9 @@ def _spec(args, vehicle) -> TuneSpec:
     lo, hi = args.gain_range
     if not lo <= 1.0 <= hi:
         raise ConfigError(f"--gain-range: must have LO <= 1 <= HI, got {lo:g} {hi:g}")
+    for option, (a, b) in (("--drag-range", args.drag_range), ("--mass-range", args.mass_range)):
+        if not a <= 1.0 <= b:
+            raise ConfigError(f"{option}: must have LO <= 1 <= HI, got {a:g} {b:g}")
     noise = noise_from_file(args.noise) if args.noise else NavNoise()
     flags = {"position_m": args.position_std, "heading_rad": args.heading_std_deg and math.radians(args.heading_std_deg),
              "velocity_m_s": args.velocity_std, "yaw_rate_rad_s": args.yaw_rate_std_deg and math.radians(args.yaw_rate_std_deg),
@@ -285,7 +331,9 @@ def _spec(args, vehicle) -> TuneSpec:
         bandwidth = tuple(per) if args.bandwidth else tuple(SETTLE_X / s for s in per)
     return TuneSpec(nav_rate_hz=args.nav_rate, delay_s=args.delay_ms / 1e3, gain_range=(lo, hi), noise=noise,
                     current_m_s=args.current, bandwidth=bandwidth, noise_fraction=args.noise_fraction, share=args.share,
-                    r_max=math.radians(args.r_max_deg), r_acc_max=math.radians(args.r_acc_max_deg))
+                    r_max=math.radians(args.r_max_deg), r_acc_max=math.radians(args.r_acc_max_deg),
+                    drag_range=tuple(float(x) for x in args.drag_range), mass_range=tuple(float(x) for x in args.mass_range),
+                    speed_margin=args.speed_margin or None, drag_at=None if args.drag_at == "auto" else args.drag_at)
 
 
 def _main(args) -> int:
@@ -297,6 +345,15 @@ def _main(args) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    problems = implausible(vehicle)
+    if problems and not args.force:
+        for line in problems:
+            print(f"error: implausible model: {line}", file=sys.stderr)
+        print("tune: refusing a model no real vehicle has (docs/tuning.md, \"Plausible models\"); identify again "
+              "(at depth: `phtrack identify --depth`), or --force", file=sys.stderr)
+        return 2
+    for line in problems:
+        print(f"warning: implausible model (--force): {line}", file=sys.stderr)
     try:
         result = tune(vehicle, spec)
     except TuneError as e:

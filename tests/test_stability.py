@@ -225,8 +225,14 @@ def test_shipped_bluerov2_gains_are_certified_with_delay_and_gain_range():
     assert c.nav_delay_s == 0.06 and c.plant_gain == (0.5, 2.0) and cfg.nav_rate_hz == 50.0
     lin = linearise(cfg.vehicle.model, c.gains)
     rho, g = worst_radius(lin, 50.0, c.nav_delay_s, c.plant_gain)
-    assert rho <= 0.98  # phtrack tune's gains (0.9757); it certifies them at 1.5 x the delay
-    assert worst_radius(lin, 50.0, 1.5 * c.nav_delay_s, c.plant_gain)[0] < 1.0
+    assert rho <= 0.98  # phtrack tune's gains (0.9758)
+    # tune certified them at 1.5 x the delay with the measured drag term; the file now takes it at the reference
+    # (drag_at, issue 22), which leaves them a delay margin of 83 ms, not 90
+    from dataclasses import replace as _replace
+
+    assert worst_radius(linearise(cfg.vehicle.model, _replace(c.gains, drag_at="measured")), 50.0, 1.5 * c.nav_delay_s,
+                        c.plant_gain)[0] < 1.0
+    assert worst_radius(lin, 50.0, 1.3 * c.nav_delay_s, c.plant_gain)[0] < 1.0
     # the 9-point grid refined near its worst is the worst of a dense grid
     from service.stability import closed_loop_matrix
 
@@ -250,7 +256,8 @@ def test_cli_delay_and_gain_range():
     doc = json.loads(ok.stdout)
     assert doc["delay_s"] == 0.06 and doc["gain_range"] == [0.5, 2.0] and doc["spectral_radius"] <= 0.98
     assert doc["margin"] == pytest.approx(1.0 - doc["spectral_radius"]) and 0.5 <= doc["worst_gain"] <= 2.0
-    assert doc["delay_margin_s"] >= 0.09 - 1e-3  # tune's margin: 1.5 x the 60 ms
+    # tune's margin was 1.5 x the 60 ms with the measured drag term; at the reference (the file's drag_at) 83 ms
+    assert doc["delay_margin_s"] >= 0.08
     text = _cli_bluerov2("--rate", "50", "--delay-ms", "60", "--gain-range", "0.5", "2")
     assert text.returncode == 0 and "stable" in text.stdout and "delay margin" in text.stdout
     too_late = _cli_bluerov2("--rate", "50", "--delay-ms", str(doc["delay_margin_s"] * 1e3 + 5), "--gain-range", "0.5", "2")
@@ -287,3 +294,224 @@ def test_config_keys_are_validated(tmp_path, key, value, why):
     path.write_text(re.sub(rf"^{key} = .*$\n", "", text, count=1, flags=re.M))
     with pytest.raises(ConfigError, match=f"{key}: missing"):
         load_daemon(path)
+
+
+# ----------------------------------------------------------------------------- at speed, over drag and mass (issue 22)
+
+SITL_4DOF = ROOT / "configs" / "vehicles" / "ardusub_sitl_4dof.toml"
+BLUEROV2_4DOF = ROOT / "configs" / "vehicles" / "bluerov2_heavy_4dof.toml"
+
+
+def _gains(vehicle, omega, drag_at):
+    from service.tuning import gains_for
+
+    return gains_for(vehicle.model, [omega] * vehicle.n, drag_at)
+
+
+def _steady_reference(nu0, n):
+    """t -> (eta*, eta*', eta*'') of steady motion at body velocity nu0 from the origin, heading 0: a straight line,
+    or a circle when turning."""
+    y = n - 1
+    u, v, r = nu0[0], nu0[1], nu0[y]
+    w = nu0[2] if n == 4 else 0.0
+
+    def ref(t):
+        psi = r * t
+        c, s = math.cos(psi), math.sin(psi)
+        N, E = (u * t, v * t) if r == 0.0 else ((s * u + (c - 1.0) * v) / r, ((1.0 - c) * u + s * v) / r)
+        heave = ([w * t], [w], [0.0]) if n == 4 else ([], [], [])
+        return ((N, E, *heave[0], psi), (c * u - s * v, s * u + c * v, *heave[1], r),
+                (r * (-s * u - c * v), r * (c * u - s * v), *heave[2], 0.0))
+    return ref
+
+
+def _steady_run(vehicle, gains, nu0, drag, mass, gain, delay_s, rate_hz, seconds, eps, plant_rate_hz=1000.0):
+    """Brute force about a steady motion: plant_sim's nonlinear plant with M and D scaled (net buoyancy left out, as
+    the certificate leaves it), the law that runs with its integral state at the equilibrium the certificate found,
+    the nav delayed (the delay line filled with the steady motion: the vehicle leads its reference by the delay, so
+    what the law sees is on it), the thrust scaled. Returns (t, |deviation from the steady motion|) per tick."""
+    from plant_sim.dynamics import rk4_step
+    from service.law import integrate_z3, tracking_law
+    from service.stability import _Family, _LawAt, plant_at
+
+    n = vehicle.n
+    p = make_params(vehicle.model, gains)
+    fam = _Family(plant_at(vehicle.model, nu0), _LawAt(p, nu0), drag, mass)
+    z3 = tuple(fam.law.steady_z3(fam.tau_eq / gain)[0])
+    pp = replace(plant_params(vehicle, mass, drag), buoyancy=0.0)
+    ref = _steady_reference(nu0, n)
+    steady = lambda t: np.array((*ref(t + delay_s)[0], *nu0))  # noqa: E731
+    dt = 1.0 / rate_hz
+    n_sub = max(1, math.ceil(plant_rate_hz / rate_hz - 1e-9))
+    h = dt / n_sub
+    lag = int(round(delay_s / h))
+    assert abs(lag * h - delay_s) < 1e-9, "the delay must be whole plant steps"
+    x = tuple(steady(0.0) + eps * np.random.default_rng(1).normal(size=2 * n))
+    history, out, zero = [x], [], (0.0,) * n
+    for k in range(int(round(seconds * rate_hz))):
+        t = k * dt
+        j = k * n_sub - lag
+        seen = history[j] if j >= 0 else tuple(steady(j * h))
+        o = tracking_law(seen[0:n], seen[n:], *ref(t), z3, p)
+        dev = np.array(x) - steady(t)
+        dev[n - 1] = math.remainder(dev[n - 1], 2.0 * math.pi)
+        out.append((t, float(np.linalg.norm(dev))))
+        tau = tuple(gain * a for a in o.tau_c)
+        for _ in range(n_sub):
+            x = rk4_step(x, tau, zero, h, pp)
+            history.append(x)
+        z3 = integrate_z3(z3, o.z3_dot, dt)
+    return np.array(out)
+
+
+def _growth(rec, rate_hz, lo=1e-12, hi=1e-6, window_s=0.4, skip_s=0.3):
+    """Growth factor per tick of the deviation while it is in the linear regime [lo, hi] (window peaks, fitted)."""
+    t, x = rec[:, 0], rec[:, 1]
+    over = np.nonzero(~(x < hi))[0]  # past the linear regime (or not finite): stop there
+    end = t[over[0]] if len(over) else t[-1]
+    idx = np.nonzero((t >= skip_s) & (t < end) & (x > lo))[0]
+    edges = np.arange(t[idx[0]], t[idx[-1]] - window_s + 1e-9, window_s)
+    assert len(edges) >= 4, "too short a linear regime to measure growth"
+    peaks = [x[(t >= e) & (t < e + window_s)].max() for e in edges]
+    return math.exp(np.polyfit(edges * rate_hz, np.log(peaks), 1)[0])
+
+
+@pytest.mark.parametrize("which, drag_at, nu0, drag, mass, gain, delay_s", [
+    # issue 22's runaway: the file's drag 6.7x the vehicle's, measured form, 1 m/s: the compensation pushes
+    ("bluerov2", "measured", (0.5, 0.0, 0.0), 0.15, 1.0, 1.0, 0.0),
+    ("bluerov2", "reference", (1.0, 0.0, 0.0), 0.15, 1.0, 1.0, 0.0),
+    ("bluerov2", "reference", (0.6, 0.3, 0.3), 0.3, 0.7, 1.5, 0.02),  # a turn while moving, everything off
+    ("sitl4", "reference", (0.0, 0.0, 0.0, 0.524), 3.0, 0.5, 0.5, 0.052),  # a turn on the spot: unstable
+    ("sitl4", "measured", (0.5, -0.4, 0.3, 0.0), 0.5, 2.0, 0.7, 0.035),  # heave too
+])
+def test_at_speed_the_certificate_agrees_with_a_steady_simulation(bluerov2, which, drag_at, nu0, drag, mass, gain, delay_s):
+    """The linearisation about steady motion, over drag, mass and gain, against the nonlinear loop started 1e-9
+    off that motion: the deviation grows or decays per tick at the certified radius (to 3e-3)."""
+    from service.config import load_vehicle
+    from service.stability import _Family, _LawAt, plant_at
+
+    vehicle = bluerov2 if which == "bluerov2" else load_vehicle(SITL_4DOF)
+    gains = _gains(vehicle, 2.0 if which == "bluerov2" else 1.5, drag_at)
+    fam = _Family(plant_at(vehicle.model, nu0), _LawAt(make_params(vehicle.model, gains), nu0), drag, mass)
+    rho = fam.radius(50.0, delay_s, gain)
+    # started far below the linear regime's top when it grows, far above rounding (~1e-14 of 20 m) when it decays
+    eps = 1e-14 if rho > 1.0 else 1e-6
+    rec = _steady_run(vehicle, gains, nu0, drag, mass, gain, delay_s, 50.0, 20.0, eps)
+    growth = _growth(rec, 50.0, lo=1e-15, hi=1e-5, window_s=1.0, skip_s=1.0)  # windows over the modes' periods
+    print(f"\n{which} {drag_at} nu0 {nu0} drag {drag} mass {mass} gain {gain} delay {delay_s}: certified {rho:.5f}, "
+          f"simulated {growth:.5f}")
+    assert growth == pytest.approx(rho, abs=3e-3)
+    assert (growth < 1.0) == (rho < 1.0)
+
+
+def test_the_equilibrium_is_one_of_the_nonlinear_loop():
+    """Started exactly on the steady motion (the integral state the certificate solved for), the nonlinear loop stays
+    on it: 3x the drag on half the mass at half the thrust, turning while moving, with the nav 52 ms late."""
+    from service.config import load_vehicle
+
+    vehicle = load_vehicle(SITL_4DOF)
+    rec = _steady_run(vehicle, _gains(vehicle, 1.5, "reference"), (0.5, 0.3, 0.0, 0.2), 3.0, 0.5, 0.5, 0.052, 50.0, 2.0, 0.0)
+    assert rec[:, 1].max() < 1e-8, rec[:, 1].max()
+
+
+def test_issue22_over_estimated_drag_at_speed():
+    """The BlueROV2 file on a vehicle with 0.15x its drag (tune's gains at 2 rad/s): the measured form is certified
+    about rest and not at 1 m/s (the compensation's (1 - k_d)(d_lin + 2 d_quad |u|) of negative damping: radius
+    1.140); the reference form at both (0.987)."""
+    from service.config import load_vehicle
+    from service.stability import Speeds
+
+    vehicle = load_vehicle(BLUEROV2_4DOF)
+    for drag_at, at_speed in (("measured", False), ("reference", True)):
+        g = _gains(vehicle, 2.0, drag_at)
+        rest = certify(vehicle.model, g, 50.0, delay_s=0.035, drag_range=(0.15, 0.15))
+        moving = certify(vehicle.model, g, 50.0, delay_s=0.035, drag_range=(0.15, 0.15), speed=Speeds(1.0, 0.0, 0.0))
+        assert rest.stable, (drag_at, rest)
+        assert moving.stable == at_speed, (drag_at, moving.spectral_radius, moving.worst_motion)
+        assert moving.worst_motion is not None and len(moving.worst_motion) == 4
+
+
+def test_the_new_ranges_at_one_and_no_speed_are_the_old_certificate(sets):
+    from service.stability import Speeds
+
+    for vehicle, gains in sets.values():
+        for kw in (dict(), dict(drag_range=(1, 1), mass_range=(1.0, 1.0)), dict(speed=Speeds())):
+            c = certify(vehicle.model, gains, 50.0, delay_s=0.04, gain_range=(0.5, 2.0), **kw)
+            old = certify(vehicle.model, gains, 50.0, delay_s=0.04, gain_range=(0.5, 2.0))
+            assert c == old and "drag_range" not in c.as_dict()
+
+
+def test_about_rest_mass_is_gain_over_mass():
+    """About rest with no linear drag (ArduSub SITL's vehicle) the plant is B / k_m and its drag nothing: a mass
+    scale k is a gain of 1 / k, exactly, and the drag scale does nothing."""
+    from service.config import load_vehicle
+    from service.stability import worst_case
+
+    vehicle = load_vehicle(SITL_4DOF)
+    g = _gains(vehicle, 1.5, "reference")
+    for k in (0.5, 2.0):
+        a = worst_case(vehicle.model, g, 50.0, 0.035, mass_range=(k, k), drag_range=(0.1, 3.0)).spectral_radius
+        b = worst_case(vehicle.model, g, 50.0, 0.035, gain_range=(1 / k, 1 / k)).spectral_radius
+        # to the central difference's h d of a quadratic drag at 0 (5e-5 N s/m), which the drag scale scales
+        assert a == pytest.approx(b, abs=1e-6)
+
+
+def test_the_law_jacobian_at_an_integral_state_is_the_law_differenced_there(paper_vehicle, paper_controller):
+    """Kx(z3) = Kx(0) + (Kz(z3) - Kz(0)) K3^-1 dg1/dx (the law's structure), and the quadratic short cut for a linear
+    Dd, against differencing the whole law at random integral states: Appendix I's Dd (speed terms, the general
+    path) and tune's (linear, the short cut)."""
+    from service.law import tracking_law
+    from service.stability import _LawAt, _jacobian
+    from service.tuning import gains_for
+
+    rng = np.random.default_rng(7)
+    for gains in (paper_controller.gains, gains_for(paper_vehicle.model, [1.2, 1.5, 1.1], "reference")):
+        p = make_params(paper_vehicle.model, gains)
+        for nu0 in ((0.0, 0.0, 0.0), (0.8, -0.3, 0.2), (0.0, 0.5, -0.4)):
+            law = _LawAt(p, nu0)
+            assert (law.H is None) == bool(np.any(gains.Dd.speed))
+            for _ in range(3):
+                z3 = rng.normal(size=3) / np.asarray(p.K3)
+                Kx, Kz = law.jacobians(z3)
+                full = _jacobian(lambda d: tracking_law(d[0:3], np.asarray(nu0) + d[3:6], (0.0,) * 3, nu0, law.acc,
+                                                        tuple(z3 + d[6:9]), p).tau_c, 9)
+                scale = np.abs(full).max()
+                np.testing.assert_allclose(Kx, full[:, 0:6], atol=1e-6 * scale)
+                np.testing.assert_allclose(Kz, full[:, 6:9], atol=1e-6 * scale)
+                np.testing.assert_allclose(law.tau(z3), tracking_law((0.0,) * 3, nu0, (0.0,) * 3, nu0, law.acc, tuple(z3),
+                                                                     p).tau_c, atol=1e-9 * scale)
+
+
+def test_a_motion_the_thrusters_cannot_hold_is_left_out():
+    """3x the drag at 2 m/s takes 1.7 kN in surge, the SITL vehicle's thrusters 206 N: with `reach` that motion is
+    not part of the linear loop (saturated), without it, it is, and the radius there is its own."""
+    from service.allocation import make_allocator
+    from service.config import load_vehicle
+    from service.stability import Speeds, reach_of, worst_case
+
+    vehicle = load_vehicle(SITL_4DOF)
+    g = _gains(vehicle, 1.5, "reference")
+    reach = reach_of(make_allocator(vehicle.thrusters, dof=vehicle.dof))
+    fast = Speeds(2.0, 0.0, 0.0)
+    held = worst_case(vehicle.model, g, 50.0, 0.035, drag_range=(3.0, 3.0), speed=fast, reach=reach)
+    every = worst_case(vehicle.model, g, 50.0, 0.035, drag_range=(3.0, 3.0), speed=fast)
+    assert max(abs(x) for x in held.motion) <= 1.0 + 1e-9  # only the half-speed motions (1 m/s: 145 N) are held
+    assert max(abs(x) for x in every.motion) > 1.0 or every.spectral_radius >= held.spectral_radius
+
+
+def test_cli_drag_mass_and_speed():
+    ok = _cli_bluerov2("--rate", "50", "--delay-ms", "35", "--gain-range", "0.5", "2", "--drag-range", "0.5", "2",
+                       "--mass-range", "0.8", "1.25", "--speed", "0.5", "--json")
+    assert ok.returncode in (0, 1), ok.stderr
+    doc = json.loads(ok.stdout)
+    assert doc["drag_range"] == [0.5, 2.0] and doc["mass_range"] == [0.8, 1.25]
+    assert doc["speed"] == {"horizontal_m_s": 0.5, "heave_m_s": 0.0, "yaw_rate_rad_s": 0.0}
+    assert 0.5 <= doc["worst_drag"] <= 2.0 and 0.8 <= doc["worst_mass"] <= 1.25 and len(doc["worst_motion"]) == 3
+    assert (ok.returncode == 0) == (doc["spectral_radius"] < 1.0)
+    text = _cli_bluerov2("--rate", "50", "--delay-ms", "35", "--drag-range", "0.5", "2", "--speed", "0.5")
+    assert "drag 0.5-2" in text.stdout and "steady motion up to 0.5 m/s" in text.stdout
+    assert "note: controller.bluerov2.toml states drag_range = [1, 1], mass_range = [1, 1]" in text.stdout
+    for bad, why in ((("--drag-range", "2", "1"), "LO must not exceed HI"), (("--mass-range", "0", "1"), "mass scale"),
+                     (("--speed", "-1"), "speed must be in")):
+        r = _cli_bluerov2(*bad)
+        assert r.returncode == 2 and why in r.stderr, (bad, r.stderr)

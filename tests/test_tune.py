@@ -310,10 +310,11 @@ def _report_gains(stdout: str) -> dict:
 
 def test_cli_writes_a_controller_the_daemon_loads_and_stability_certifies(tmp_path):
     out = tmp_path / "c.toml"
+    rest = ("--drag-range", "1", "1", "--mass-range", "1", "1", "--speed-margin", "0")  # issue 15's tune: about rest
     text = subprocess.Popen([*PHTRACK, "tune", "--vehicle", "configs/vehicles/paper_rov.toml", "--position-std", "0.01",
-                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                             *rest, "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     as_json = subprocess.Popen([*PHTRACK, "tune", "--vehicle", "configs/vehicles/paper_rov.toml", "--position-std", "0.01",
-                                "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                                *rest, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     stdout, stderr = text.communicate(timeout=60)
     assert text.returncode == 0, stderr
     assert f"wrote {out}" in stdout
@@ -340,6 +341,8 @@ def test_cli_writes_a_controller_the_daemon_loads_and_stability_certifies(tmp_pa
     assert cfg.nav_rate_hz == 50.0
     assert cfg.controller.nav_delay_s == 0.06
     assert tuple(cfg.controller.plant_gain) == (0.5, 2.0)
+    assert cfg.controller.drag_range == (1.0, 1.0) and cfg.controller.mass_range == (1.0, 1.0)
+    assert g.drag_at == "measured" and report["drag_at"] == "measured" and report["speed"] is None
     assert cfg.controller.rate_hz >= cfg.nav_rate_hz
     assert cfg.watchdog.nav_timeout_s >= 10.0 / 50.0
     r, e = cfg.reference_model, cfg.envelope
@@ -420,3 +423,114 @@ def test_set_key_refuses_a_missing_section_or_key():
         set_key(BASE, "gains", "linear", "[[1.0]]")
     with pytest.raises(ConfigError, match=r"no \[gains.Dd\] K2"):  # the key of another section
         set_key(BASE, "gains.Dd", "K2", "[1.0]")
+
+
+# ----------------------------------------------------------------------------- 7. issue 22: drag, mass, speed; plausible models
+
+SITL_3DOF = ROOT / "configs" / "vehicles" / "ardusub_sitl.toml"
+BLUEROV2_4DOF = ROOT / "configs" / "vehicles" / "bluerov2_heavy_4dof.toml"
+
+
+@pytest.fixture(scope="module")
+def robust(tmp_path_factory):
+    """`phtrack tune` with its defaults (drag 0.1-3, mass 0.5-2, steady motion up to 1.25 x the reference's limits) on
+    ArduSub SITL's 3-DOF vehicle, at its 35 ms nav delay: the file it writes and the JSON report."""
+    out = tmp_path_factory.mktemp("robust") / "c.toml"
+    args = [*PHTRACK, "tune", "--vehicle", str(SITL_3DOF), "--delay-ms", "35", "--current", "0", "--share", "0.9",
+            "--base", str(ROOT / "configs" / "controller.bluerov2.toml")]
+    r = subprocess.run([*args, "--out", str(out)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    j = subprocess.run([*args, "--json"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 0 and j.returncode == 0, r.stderr + j.stderr
+    print("\n" + r.stdout)
+    return out, json.loads(j.stdout), r.stdout
+
+
+def test_robust_tune_takes_the_reference_form_and_says_why(robust):
+    """With the BlueROV2-like margins of issue 22 no gains certify the measured form at speed (the over-estimated drag's
+    compensation is negative damping): tune takes drag_at = reference and names the measured form's failure."""
+    _, report, stdout = robust
+    assert report["drag_at"] == "reference"
+    assert report["drag_note"].startswith("drag_at = reference: with drag_at = measured, ")
+    assert "drag_at = measured" in stdout and "drag 0.1-3, mass 0.5-2" in stdout
+    assert report["drag_range"] == [0.1, 3.0] and report["mass_range"] == [0.5, 2.0]
+
+
+def test_robust_tune_is_certified_over_drag_mass_and_speed(robust):
+    from service.allocation import make_allocator
+    from service.config import load_vehicle
+    from service.stability import Speeds, reach_of, worst_case
+
+    out, report, _ = robust
+    cfg = load_daemon(out)
+    c, vehicle = cfg.controller, load_vehicle(SITL_3DOF)
+    assert c.drag_range == (0.1, 3.0) and c.mass_range == (0.5, 2.0) and c.gains.drag_at == "reference"
+    assert c.nav_delay_s == 0.035 and c.plant_gain == (0.5, 2.0)
+    sp = report["speed"]
+    speed = Speeds(sp["horizontal_m_s"], sp["heave_m_s"], sp["yaw_rate_rad_s"])
+    r = cfg.reference_model
+    # the speeds certified are 1.25 x the reference's limits as written (lowered where the loop needed it)
+    assert speed.horizontal == pytest.approx(1.25 * r.v_max, rel=1e-3)
+    assert speed.yaw_rate == pytest.approx(1.25 * r.r_max, rel=1e-3)
+    assert all(0.0 < f <= 1.0 for f in report["speed_factors"])
+    reach = reach_of(make_allocator(vehicle.thrusters, dof=vehicle.dof))
+    cert = certify(vehicle.model, c.gains, 50.0, delay_s=0.035, gain_range=c.plant_gain, drag_range=c.drag_range,
+                   mass_range=c.mass_range, speed=speed, reach=reach)
+    assert cert.stable and cert.spectral_radius == pytest.approx(report["spectral_radius"], abs=1e-6)
+    # with the 50 % delay margin, as the gains were written (5 digits)
+    w = worst_case(vehicle.model, c.gains, 50.0, 1.5 * 0.035, c.plant_gain, c.drag_range, c.mass_range, speed, reach)
+    assert w.spectral_radius < 1.0, w
+    # and the measured form is not: the same gains with eq (19)'s drag at the measured nu
+    from dataclasses import replace
+
+    m = worst_case(vehicle.model, replace(c.gains, drag_at="measured"), 50.0, 0.035, c.plant_gain, c.drag_range,
+                   c.mass_range, speed, reach, refine=False)
+    assert m.spectral_radius > 1.0, m
+
+
+def _identified_at_the_surface(tmp_path) -> Path:
+    """Issue 22's model: identify at the surface fitted 0.77 kg in heave (the up-steps end at the surface)."""
+    import re as _re
+
+    text = BLUEROV2_4DOF.read_text()
+    text = _re.sub(r"\[\[0\.0, 0\.0, 32\.18, 0\.0\]", "[[0.0, 0.0, 0.77, 0.0]", text)
+    text = text.replace("[0.0, 0.0, 32.18, 0.0],", "[0.0, 0.0, 0.77, 0.0],")
+    path = tmp_path / "surface_identified.toml"
+    path.write_text(text)
+    return path
+
+
+def test_implausible_models_are_named_with_their_bound(tmp_path):
+    from service.config import load_vehicle
+    from service.tuning import implausible
+
+    for f in sorted((ROOT / "configs" / "vehicles").glob("*.toml")):
+        assert implausible(load_vehicle(f)) == [], f
+    bad = load_vehicle(_identified_at_the_surface(tmp_path))
+    assert bad.model.M[2, 2] == 0.77
+    problems = implausible(bad)
+    assert any("M[2][2] (heave mass)" in p and "0.77 kg" in p and "g, over 4 g" in p for p in problems), problems
+    assert any("M[1][1] (sway mass) 20.62 kg is over 5 x the heave mass 0.77 kg" in p for p in problems), problems
+    assert all(p.startswith(str(bad.path)) for p in problems)
+
+
+def test_cli_refuses_an_implausible_model_without_force(tmp_path, capsys):
+    path = _identified_at_the_surface(tmp_path)
+    code = _cli_in_process(["tune", "--vehicle", str(path)])
+    out, err = capsys.readouterr()
+    assert code == 2 and out == "", (out, err)
+    assert f"error: implausible model: {path}: [model] M[2][2] (heave mass) 0.77 kg" in err and "--force" in err
+    code = _cli_in_process(["tune", "--vehicle", str(path), "--force", "--drag-range", "1", "1", "--mass-range", "1", "1",
+                            "--speed-margin", "0", "--json"])
+    out, err = capsys.readouterr()
+    # forced past the bounds, it is tuned as any model is (here: 0.77 kg of heave is not certified at 50 Hz, 90 ms)
+    assert code in (0, 1) and "warning: implausible model (--force)" in err and "refusing" not in err, err
+    assert code == 0 or "cannot meet the target: heave" in err
+
+
+@pytest.mark.parametrize("args, option", [(("--drag-range", "2", "3"), "--drag-range"), (("--mass-range", "0.5", "0.9"), "--mass-range"),
+                                          (("--drag-range", "0", "1"), "--drag-range"), (("--speed-margin", "-1"), "--speed-margin"),
+                                          (("--drag-at", "nowhere"), "--drag-at")])
+def test_cli_bad_range_exits_2(args, option, capsys):
+    code = _cli_in_process(["tune", "--vehicle", str(PAPER_VEHICLE), *args])
+    out, err = capsys.readouterr()
+    assert code == 2 and option in err and out == "", (out, err)
