@@ -20,6 +20,14 @@ Nothing moves before navigation arrives (no LOCAL_POSITION_NED until ArduSub's E
 origin); the vehicle is armed for the sequence, GCS heartbeats keep ArduSub's GCS
 failsafe quiet, and on the way out, error or not, the sticks go neutral and the vehicle
 is disarmed. Failures are one line and exit 2.
+
+Heave needs free water (issue 22): at the surface the up-steps end against it (SIM_Submarine fades the buoyancy
+out over the hull's height, a real hull leaves the water), and the fit then took 0.77 kg for 32 kg, a 192 ms
+delay, NRMSE 0.156. So a 4-DOF vehicle first dives to `--depth` in MANUAL (a bounded PD on the throttle), holds
+that depth with the throttle while surge, sway and yaw are stepped (the vectored_6dof frame's vertical motors
+move nothing else), is brought back to it before the heave steps, and the heave steps' data are refused if the
+vehicle came within SURFACE_CLEARANCE_M of the surface. A fit is checked (fit_problems: NRMSE, delay, the model's
+physical plausibility, the surface); with any problem the file is not written without `--force`, exit 1.
 """
 
 from __future__ import annotations
@@ -38,6 +46,44 @@ from service.rc_map import FRAMES, RcMap, make_rc_map, wrench_from_sticks
 
 DOFS = (("surge", 4), ("sway", 5), ("yaw", 3))  # (name, 0-based RC channel index)
 DOFS_4 = (("surge", 4), ("sway", 5), ("heave", 2), ("yaw", 3))  # heave: channel 3, the throttle
+THROTTLE = 2  # 0-based channel 3
+DEFAULT_DEPTH_M = 5.0  # m: the heave steps' +-1-2 m stay clear of the surface, in water any pool or ROV has
+
+# What a fit must meet to be written without --force (issue 22: 0.77 kg, 192 ms, NRMSE 0.156 from the surface).
+# The face's fits are NRMSE 0.01-0.03 with a 35-60 ms delay (its SIM_NAV_DELAY_MS and the thrusters' lag); a real
+# ArduSub's EKF and telemetry add 30-60 ms. 0.1 is several times any clean fit, and a 150 ms lag is no vehicle's
+# estimator: it is a model fitted to something other than free motion (the surface, a tether, a wall).
+NRMSE_MAX = 0.10
+DELAY_MAX_S = 0.15
+SURFACE_CLEARANCE_M = 0.5  # m: shallower than this during the heave steps, their data meet the surface
+DEPTH_KP_US_M = 300.0  # throttle PD to reach and hold a depth: us per m of depth error ...
+DEPTH_KD_US_M_S = 400.0  # ... and per m/s of heave speed (the BlueROV2: ~30 N/m, 40 N s/m; it stops ~0.2 m short of
+# the target against its 2 N of buoyancy, the motors' 25 us dead zone and 40 us for 2 N)
+DIVE_TOLERANCE_M, DIVE_SETTLED_S, DIVE_TIMEOUT_S = 0.3, 1.0, 120.0
+
+
+def depth_throttle(depth: float, w: float, target: float, limit_us: float) -> int:
+    """Channel 3's PWM that brings the vehicle to `target` depth (m, down positive; w down positive): a PD, bounded
+    to `limit_us` from neutral (the steps' own bound). Throttle above neutral pushes up."""
+    push_down = DEPTH_KP_US_M * (target - depth) - DEPTH_KD_US_M_S * w
+    return int(round(NEUTRAL - max(-limit_us, min(limit_us, push_down))))
+
+
+def fit_problems(fits: dict, min_depth: float | None = None, vehicle_problems: list[str] = ()) -> list[str]:
+    """Why a fit is not one to write (each a line naming the DOF, the value and the bound): NRMSE over NRMSE_MAX, a
+    delay over DELAY_MAX_S, heave steps within SURFACE_CLEARANCE_M of the surface (min_depth, m), and the model's
+    implausibilities (service.tuning.implausible of the vehicle it makes)."""
+    out = []
+    for name, f in fits.items():
+        if f["nrmse"] > NRMSE_MAX:
+            out.append(f"{name}: NRMSE {f['nrmse']:.3f}, over {NRMSE_MAX:g}: the fitted model does not reproduce the motion")
+        if f["delay_s"] > DELAY_MAX_S:
+            out.append(f"{name}: fitted delay {1e3 * f['delay_s']:.0f} ms, over {1e3 * DELAY_MAX_S:.0f} ms: no estimator "
+                       "lags that much; the motion was not free")
+    if min_depth is not None and "heave" in fits and min_depth < SURFACE_CLEARANCE_M:
+        out.append(f"heave: the steps came to {min_depth:.2f} m of the surface (under {SURFACE_CLEARANCE_M:g} m): an "
+                   "up-step there ends against it; identify deeper (--depth)")
+    return out + list(vehicle_problems)
 
 
 def _fit(t: np.ndarray, u: np.ndarray, v: np.ndarray, offset: bool = False) -> tuple[float, float, float, float, float]:
@@ -170,7 +216,9 @@ def _wait_ack(conn, mav, command: int, timeout: float):
 
 
 def identify(url: str, step_pwm: int, step_s: float, rc: RcMap, rate_hz: float = 50.0, nav_timeout_s: float = 60.0,
-             say=print) -> dict:
+             say=print, depth_m: float = 0.0) -> dict:
+    """The fits per DOF (fit_dof), and for a 4-DOF vehicle "_min_heave_depth": the shallowest depth during the heave
+    steps. depth_m > 0 (4 DOF): dive there first and hold it (module docstring)."""
     from pymavlink import mavutil
     from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -221,12 +269,65 @@ def identify(url: str, step_pwm: int, step_s: float, rc: RcMap, rate_hz: float =
             raise IdentifyError(f"arming refused ({'no answer' if ack is None else f'MAV_RESULT {ack.result}'})")
         armed = True
         dofs = DOFS_4 if heave else DOFS
+        state = {"att": None, "z": None, "vz": None, "next_hb": next_hb}
+
+        def pump(timeout: float):
+            """One message: keep the heartbeat, the latest attitude and depth; a disarm is an error."""
+            now = time.monotonic()
+            if now >= state["next_hb"]:
+                _heartbeat(conn, mav)
+                state["next_hb"] = now + 1.0
+            m = conn.recv_match(type=["ATTITUDE", "LOCAL_POSITION_NED", "HEARTBEAT", "RC_CHANNELS"], blocking=True,
+                                timeout=timeout)
+            if m is None or m.get_srcSystem() != target:
+                return None
+            if m.get_type() == "HEARTBEAT":
+                if m.get_srcComponent() == 1 and not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
+                    raise IdentifyError("the vehicle disarmed itself during identification")
+            elif m.get_type() == "ATTITUDE":
+                state["att"] = (m.yaw, m.yawspeed)
+            elif m.get_type() == "LOCAL_POSITION_NED":
+                state["z"], state["vz"] = m.z, m.vz
+            return m
+
+        def settle_at(depth: float, why: str):
+            """Sticks neutral but the throttle, which brings the vehicle to `depth` and holds it there a while."""
+            say(f"identify: {why} to {depth:g} m (now {state['z'] if state['z'] is not None else float('nan'):.2f} m)")
+            deadline, settled_since, next_send = time.monotonic() + DIVE_TIMEOUT_S, None, 0.0
+            while True:
+                now = time.monotonic()
+                if now > deadline:
+                    raise IdentifyError(f"could not reach {depth:g} m depth within {DIVE_TIMEOUT_S:g} s (at "
+                                        f"{state['z']:.2f} m): not stepping heave near the surface")
+                if now >= next_send and state["z"] is not None:
+                    pwm = list(NEUTRAL8)
+                    pwm[THROTTLE] = depth_throttle(state["z"], state["vz"], depth, step_pwm)
+                    conn.mav.rc_channels_override_send(target, 1, *rc_override(pwm, heave))
+                    next_send = now + 1.0 / rate_hz
+                pump(0.05)
+                if state["z"] is None:
+                    continue
+                if abs(state["z"] - depth) < DIVE_TOLERANCE_M and abs(state["vz"]) < 0.1:
+                    settled_since = settled_since or now
+                    if now - settled_since >= DIVE_SETTLED_S:
+                        return
+                else:
+                    settled_since = None
+
+        hold = heave and depth_m > 0.0
+        if hold:
+            while state["z"] is None:
+                pump(0.2)
+            depth_m = max(depth_m, float(state["z"]))  # deeper already: hold it there, do not rise to it
+            settle_at(depth_m, "diving")
         say(f"identify: armed; {len(dofs)} DOFs x 4 steps of {step_s:g} s at +-{step_pwm} us")
         fits = {}
-        att = None
+        min_heave_depth = None
         for name, ch in dofs:
             rows, seen_rc = [], []
             dof = rc.dofs.index(name)
+            if hold and name == "heave":
+                settle_at(depth_m, "back")
             # heave: down first (a buoyant vehicle near the surface would break it going up first)
             for level in ((-1, 0, 1, 0) if name == "heave" else (1, 0, -1, 0)):
                 pwm = list(NEUTRAL8)
@@ -239,24 +340,20 @@ def identify(url: str, step_pwm: int, step_s: float, rc: RcMap, rate_hz: float =
                 while time.monotonic() < end:
                     now = time.monotonic()
                     if now >= next_send:
+                        if hold and name != "heave" and state["z"] is not None:  # the other DOFs' steps at depth
+                            pwm[THROTTLE] = depth_throttle(state["z"], state["vz"], depth_m, step_pwm)
                         conn.mav.rc_channels_override_send(target, 1, *rc_override(pwm, heave))
                         next_send = now + 1.0 / rate_hz
-                    if now >= next_hb:
-                        _heartbeat(conn, mav)
-                        next_hb = now + 1.0
-                    m = conn.recv_match(type=["ATTITUDE", "LOCAL_POSITION_NED", "HEARTBEAT", "RC_CHANNELS"], blocking=True, timeout=0.05)
-                    if m is None or m.get_srcSystem() != target:
+                    m = pump(0.05)
+                    if m is None:
                         continue
-                    if m.get_type() == "HEARTBEAT":
-                        if m.get_srcComponent() == 1 and not m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED:
-                            raise IdentifyError(f"the vehicle disarmed itself during the {name} steps")
-                    elif m.get_type() == "RC_CHANNELS":
+                    if m.get_type() == "RC_CHANNELS":
                         seen_rc.append((m.time_boot_ms / 1000.0, getattr(m, f"chan{ch + 1}_raw")))
-                    elif m.get_type() == "ATTITUDE":
-                        att = (m.yaw, m.yawspeed)
-                    elif att is not None:
-                        _, nu = nav_from_mavlink(m.x, m.y, m.vx, m.vy, *att, *((m.z, m.vz) if heave else (None, None)))
+                    elif m.get_type() == "LOCAL_POSITION_NED" and state["att"] is not None:
+                        _, nu = nav_from_mavlink(m.x, m.y, m.vx, m.vy, *state["att"], *((m.z, m.vz) if heave else (None, None)))
                         rows.append((m.time_boot_ms / 1000.0, force, nu[dof]))
+                        if name == "heave":
+                            min_heave_depth = m.z if min_heave_depth is None else min(min_heave_depth, m.z)
             data, dropped = in_time_order(rows)
             if len(data) < 20:
                 raise IdentifyError(f"only {len(data)} navigation samples during the {name} steps: too few to fit")
@@ -272,8 +369,12 @@ def identify(url: str, step_pwm: int, step_s: float, rc: RcMap, rate_hz: float =
                 raise IdentifyError(f"the {name} fit is not a vehicle (m {f['m']:.4g}, d1 {f['d1']:.4g}, d2 {f['d2']:.4g}): "
                                     "too little motion? try a larger --step-pwm or a longer --step-s")
             extra = f", net buoyancy {f['b']:.3g} N (down +)" if name == "heave" else ""
+            if name == "heave":
+                extra += f", depth {min_heave_depth:.2f} m at the shallowest"
             say(f"  {name}: m {f['m']:.4g}, d1 {f['d1']:.4g}, d2 {f['d2']:.4g} (N, N m){extra}, delay {1e3 * f['delay_s']:.0f} ms, NRMSE {f['nrmse']:.3f}, "
                 f"{f['samples']} samples, |v| up to {f['v_max']:.3g}")
+        if heave:
+            fits["_min_heave_depth"] = min_heave_depth
         return fits
     finally:
         try:
@@ -301,6 +402,10 @@ def add_parser(sub) -> None:
                    help="ArduSub's frame (default: vectored_6dof for a 4-DOF vehicle, vectored otherwise)")
     p.add_argument("--nav-timeout", type=validate.arg(lambda v: validate.in_range(v, 1.0, 600.0, " s")), default=60.0,
                    help="seconds to wait for navigation before giving up (1-600, default 60)")
+    p.add_argument("--depth", type=validate.arg(lambda v: validate.in_range(v, 0.0, 300.0, " m")), default=DEFAULT_DEPTH_M,
+                   metavar="M", help=f"4 DOF: dive to this depth first and hold it for the steps (default {DEFAULT_DEPTH_M:g} m; "
+                                     "0: stay where it is)")
+    p.add_argument("--force", action="store_true", help="write the file even when the fit is poor (exit 1 still)")
     p.set_defaults(func=_main)
 
 
@@ -310,7 +415,22 @@ def _step_pwm(text: str) -> int:
     return int(v)
 
 
+def _identified_vehicle(text: str, path: Path):
+    """The vehicle the fit makes, loaded as tune will load it (from the text about to be written)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        tmp = Path(d) / path.name
+        tmp.write_text(text)
+        v = load_vehicle(tmp)
+    from dataclasses import replace
+
+    return replace(v, path=path)
+
+
 def _main(args) -> int:
+    from service.tuning import implausible
+
     problem = validate.mavlink_url(args.mavlink)
     if problem is not None:
         print(f"error: --mavlink {args.mavlink!r} {problem}", file=sys.stderr)
@@ -319,11 +439,23 @@ def _main(args) -> int:
         vehicle = load_vehicle(args.vehicle)
         frame = args.frame or ("vectored_6dof" if vehicle.n == 4 else "vectored")
         rc = make_rc_map(vehicle.thrusters, frame, dof=vehicle.dof)
-        fits = identify(args.mavlink, args.step_pwm, args.step_s, rc, nav_timeout_s=args.nav_timeout)
+        fits = identify(args.mavlink, args.step_pwm, args.step_s, rc, nav_timeout_s=args.nav_timeout,
+                        depth_m=args.depth if vehicle.n == 4 else 0.0)
+        min_depth = fits.pop("_min_heave_depth", None)
+        text = vehicle_toml(args.name, fits, args.mavlink, args.vehicle)
+        problems = fit_problems(fits, min_depth, implausible(_identified_vehicle(text, args.out)))
+        if problems and not args.force:
+            for line in problems:
+                print(f"error: poor fit: {line}", file=sys.stderr)
+            print(f"identify: not writing {args.out} (--force writes it anyway)", file=sys.stderr)
+            return 1
+        for line in problems:
+            print(f"warning: poor fit (--force): {line}", file=sys.stderr)
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(vehicle_toml(args.name, fits, args.mavlink, args.vehicle))
+        args.out.write_text(text if not problems else text.replace("\n\n[vehicle]", "\n# POOR FIT, written with --force:\n"
+                                                                   + "".join(f"#   {p}\n" for p in problems) + "\n[vehicle]", 1))
     except (ConfigError, IdentifyError, ValueError, OSError, np.linalg.LinAlgError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {args.out}")
-    return 0 if all(f["nrmse"] < 0.2 for f in fits.values()) else 1
+    return 1 if problems else 0

@@ -1,4 +1,6 @@
-"""`phtrack identify` on the plant's ArduSub face: a fit in newtons that does not depend on the step size.
+"""`phtrack identify` on the plant's ArduSub face: a fit in newtons that does not depend on the step size, and
+(issue 22) a heave fit that is not made against the surface: from the surface of ArduSub SITL's vehicle (the face
+with its surface) identify dives first; told not to, it refuses the fit and writes nothing.
 
 The face drives the BlueROV2 Heavy (von Benzon et al.) through ArduSub's vectored mixing and
 the thrusters' quadratic, dead-zoned curve. Fitted in thrust units through the same chain,
@@ -73,6 +75,15 @@ def _face4(tmp_path):
     return plant, mp
 
 
+def _face_sitl(tmp_path):
+    """The face with ArduSub SITL's own vehicle and its surface (configs/sim.ardusub_sitl_4dof.toml), at the surface."""
+    zp, mp = free_port(), free_port()
+    cfg = configure(ROOT / "configs/sim.ardusub_sitl_4dof.toml", tmp_path, f"ids{mp}", zp, (free_port(),))
+    plant = Process(["sim", "--mavlink", f"tcpin:127.0.0.1:{mp}", "--config", str(cfg)])
+    wait_for(lambda: any("ArduSub face" in ln for ln in plant.lines), 30, "the plant's ArduSub face")
+    return plant, mp
+
+
 class Identified:
     """Three vehicles (faces) identified at once: +-100 us and +-200 us steps of the 3-DOF Heavy, and +-150 us of the
     4-DOF one (heave). The same figures as one after the other (each sample is labelled with the input its own vehicle
@@ -80,15 +91,18 @@ class Identified:
     when a test asks for it: the 3-DOF runs end ~8 s before the 4-DOF one (4 DOFs to step), and the tests that need
     only them, or none, run meanwhile. identified[name] -> (exit code, output, vehicle file)."""
 
+    SITL = ("--step-pwm", "150", "--vehicle", str(ROOT / "configs/vehicles/ardusub_sitl_4dof.toml"))
     JOBS = {"100": ("--step-pwm", "100"), "200": ("--step-pwm", "200"),
-            "heave": ("--step-pwm", "150", "--vehicle", str(ROOT / "configs/vehicles/bluerov2_heavy_4dof.toml"))}
+            "heave": ("--step-pwm", "150", "--vehicle", str(ROOT / "configs/vehicles/bluerov2_heavy_4dof.toml")),
+            "surface": (*SITL, "--depth", "0"), "dive": SITL}
 
     def __init__(self, tmp):
         self.faces, self.runs, self.done, self._waiters = {}, {}, {}, {}
         try:
             for name in self.JOBS:
                 (tmp / name).mkdir()
-                self.faces[name] = _face4(tmp / name) if name == "heave" else face(tmp / name)
+                self.faces[name] = (_face4(tmp / name) if name == "heave" else _face_sitl(tmp / name)
+                                    if name in ("surface", "dive") else face(tmp / name))
             for name, args in self.JOBS.items():
                 out = tmp / f"identified_{name}.toml"
                 self.runs[name] = (out, subprocess.Popen(_identify_args(self.faces[name][1], out, *args), cwd=ROOT, text=True,
@@ -103,7 +117,7 @@ class Identified:
     def _wait(self, name: str) -> None:
         out, proc = self.runs[name]
         try:
-            text, _ = proc.communicate(timeout=180)
+            text, _ = proc.communicate(timeout=240)
         except subprocess.TimeoutExpired:
             proc.kill()
             text, _ = proc.communicate()
@@ -112,7 +126,7 @@ class Identified:
         self.done[name] = (proc.returncode, text, out)
 
     def __getitem__(self, name: str) -> tuple[int, str, Path]:
-        self._waiters[name].join(200)
+        self._waiters[name].join(260)
         assert name in self.done, f"identify {name}: no result"
         return self.done[name]
 
@@ -213,9 +227,11 @@ def test_identify_tune_fly_reaches_a_ten_metre_goal_within_5_cm(identified, tmp_
     code, text, vehicle = identified["100"]
     assert code == 0 and vehicle.is_file(), text
     tuned = tmp_path / "controller.identified.toml"
+    # certified over what identify can be off by: the worst of 6 runs was 7 % in mass and 4 % in drag (README), x 1.25
     r = subprocess.run([sys.executable, "-m", "clients.cli", "tune", "--vehicle", str(vehicle), "--current", "0.1",
+                        "--drag-range", "0.8", "1.25", "--mass-range", "0.8", "1.25",
                         "--base", str(ROOT / "configs/controller.bluerov2.toml"), "--out", str(tuned)],
-                       cwd=ROOT, capture_output=True, text=True, timeout=120)
+                       cwd=ROOT, capture_output=True, text=True, timeout=240)
     print("\n" + r.stdout)
     assert r.returncode == 0 and tuned.is_file(), r.stderr
     chain = ArduSubChain(tmp_path, f"itf{free_port()}", daemon_base=tuned)
@@ -242,3 +258,53 @@ def test_identify_steps_heave_on_a_4_dof_vehicle(identified):
     # about 2x the worst of 6 runs (README): m 3.4 %, d2 2.1 %, d1 0.95 N s/m, net buoyancy 0.11 N
     assert abs(m - 32.18) / 32.18 < 0.07 and abs(q - 190.0) / 190.0 < 0.05 and abs(v.model.D.linear[2, 2] - 33.0) < 2.0
     assert abs(v.net_buoyancy_n + 2.0) < 0.2
+
+
+# ----------------------------------------------------------------------------- issue 22: heave away from the surface
+
+
+def test_identify_from_the_surface_refuses_heave_and_writes_nothing(identified):
+    """ArduSub SITL's vehicle floats at 0.127 m; with --depth 0 the heave up-steps end against the surface, and
+    identify says so and does not write the file (exit 1)."""
+    code, text, out = identified["surface"]
+    assert code == 1, text
+    assert "error: poor fit: heave: the steps came to 0." in text and "of the surface" in text and "--depth" in text
+    assert "not writing" in text and not out.exists()
+
+
+def test_identify_dives_first_and_fits_heave_at_depth(identified):
+    """From the surface, by default: a dive to 5 m, the depth held through the other steps, back to it for heave.
+    The SITL vehicle's 10.5 kg, 68.98 N/(m/s)^2 and -0.627 N (configs/vehicles/ardusub_sitl_4dof.toml) are fitted."""
+    code, text, out = identified["dive"]
+    assert code == 0, text
+    assert "diving to 5 m" in text
+    v = load_vehicle(out)
+    m, q, b = v.model.M[2, 2], v.model.D.speed[2, 2], v.net_buoyancy_n
+    print(f"\nSITL heave from 5 m: m {m:.3f} (truth 10.5), d2 {q:.3f} (truth 68.98), net buoyancy {b:.3f} N (truth -0.627)")
+    # one run: m +2.8 %, d2 -0.5 %, b 0.013 N; at the surface the same steps gave m 8.31, b -0.29
+    assert abs(m - 10.5) / 10.5 < 0.08 and abs(q - 68.98) / 68.98 < 0.05 and abs(b + 0.627) < 0.1
+    for i, (truth_m, truth_d2) in enumerate(((10.5, 48.28), (10.5, 62.08))):
+        assert abs(v.model.M[i, i] - truth_m) / truth_m < 0.08 and abs(v.model.D.speed[i, i] - truth_d2) / truth_d2 < 0.05
+
+
+def test_depth_throttle_is_a_bounded_pd():
+    from clients.identify import depth_throttle
+
+    assert depth_throttle(5.0, 0.0, 5.0, 150) == 1500
+    assert depth_throttle(0.0, 0.0, 5.0, 150) == 1350  # shallow: down, at the bound (throttle below neutral pushes down)
+    assert depth_throttle(10.0, 0.0, 5.0, 150) == 1650
+    assert depth_throttle(4.9, 0.3, 5.0, 150) == 1500 - round(300.0 * 0.1 - 400.0 * 0.3)  # moving down fast: brake
+
+
+def test_fit_problems_name_the_dof_value_and_bound():
+    from clients.identify import fit_problems
+
+    good = {"m": 10.0, "d1": 0.1, "d2": 50.0, "b": 0.0, "delay_s": 0.046, "nrmse": 0.01, "samples": 400, "v_max": 0.7}
+    assert fit_problems({"surge": good, "heave": good}, min_depth=4.8) == []
+    # issue 22's fit from the surface: 192 ms, NRMSE 0.156, up-steps ending at 0.13 m
+    bad = dict(good, delay_s=0.192, nrmse=0.156)
+    problems = fit_problems({"surge": good, "heave": bad}, min_depth=0.13, vehicle_problems=["x: implausible"])
+    assert problems == ["heave: NRMSE 0.156, over 0.1: the fitted model does not reproduce the motion",
+                        "heave: fitted delay 192 ms, over 150 ms: no estimator lags that much; the motion was not free",
+                        "heave: the steps came to 0.13 m of the surface (under 0.5 m): an up-step there ends against it; "
+                        "identify deeper (--depth)", "x: implausible"]
