@@ -3,7 +3,8 @@
     flock /tmp/sitl.lock .venv/bin/python -m bench.sitl_bridge_checks sitl --instance 3 --out /tmp/checks_sitl.json
     flock /tmp/sitl.lock .venv/bin/python -m bench.sitl_bridge_checks face --out /tmp/checks_face.json
     .venv/bin/python -m bench.sitl_bridge_checks report /tmp/checks_sitl.json [/tmp/checks_face.json ...]
-    (--root DIR runs phtrack's processes from another checkout, e.g. a worktree of an older commit: the "before")
+    (--root DIR runs phtrack's processes from another checkout, e.g. a worktree with the older bridge: the "before";
+    --label names the run in the report)
 
 `sitl` starts the firmware (`../shared/ardusub-sitl/run.sh OUTDIR vectored_6dof INSTANCE`; MAVLink on 5760 + 10 I for
 the bridge, + 2 for a second GCS, + 3 for a read-only observer), `face` the plant's ArduSub face
@@ -442,8 +443,9 @@ def _commit(root: Path) -> str:
         return "?"
 
 
-def run(target: str, instance: int, root: Path, out: Path, checks: list[str]) -> None:
+def run(target: str, instance: int, root: Path, out: Path, checks: list[str], label: str = "") -> None:
     rig = Rig(target, instance, root, out)
+    rig.results["label"] = label
     try:
         rig.start()
         for name in checks:
@@ -472,7 +474,7 @@ def report(paths: list[Path]) -> None:
         "reboot": ("unforced_ack", "forced_ack", "daemon_failsafe_after_s", "bridge_back_after_s", "nav_50hz_after_s",
                    "daemon_after_nav", "arm_exit", "hold_after_arm_s", "armed_manual_after_arm_s", "5s_later"),
     }
-    print(" | ".join(["check", *(f"{r['target']} @{r.get('commit')}" for r in runs)]))
+    print(" | ".join(["check", *(f"{r['target']} {r.get('label', '')} @{r.get('commit')}" for r in runs)]))
     for check, ks in keys.items():
         for k in ks:
             print(" | ".join([f"{check}.{k}", *(str(r.get(check, {}).get(k, r.get(check, {}).get("error", "-"))) for r in runs)]))
@@ -493,6 +495,7 @@ def main() -> int:
         q.add_argument("--instance", type=int, default=3)
         q.add_argument("--root", type=Path, default=HERE)
         q.add_argument("--out", type=Path, required=True)
+        q.add_argument("--label", default="", help="what this run is, in the report (e.g. before, after)")
         q.add_argument("--checks", default="other_gcs_arm,centred_pilot,controller_killed,reboot,runaway")
     q = sub.add_parser("report")
     q.add_argument("files", type=Path, nargs="+")
@@ -500,7 +503,7 @@ def main() -> int:
     if a.what == "report":
         report(a.files)
         return 0
-    run(a.what, a.instance, a.root.resolve(), a.out.resolve(), a.checks.split(","))
+    run(a.what, a.instance, a.root.resolve(), a.out.resolve(), a.checks.split(","), a.label)
     return 0
 
 

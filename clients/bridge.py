@@ -88,9 +88,13 @@ RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) pilot input; ArduSub's own safety stays
   arming's neutral sticks) is overwritten, else the flag is taken as a value left over and
   cleared. With `command = "manual"` the bridge's own MANUAL_CONTROL sets channel 7 too: the marker
   is written once when it falls silent, and while it sends only the share of samples shows another
-  pilot. Measured on the face (ArduSub's 50 Hz RC read modelled), a second GCS's centred
-  MANUAL_CONTROL at 25 Hz against the controller driving: detected in 0.02-0.03 s, kept for as
-  long as it was sent, cleared 0.7-0.9 s after it stopped.
+  pilot. A second GCS's centred MANUAL_CONTROL at 25 Hz against the controller driving (bench/sitl_bridge_checks.py,
+  tests/test_bridge.py): on the real ArduSub SITL detected in 0.013-0.015 s, in every bridge/status for the 10 s it
+  was sent, cleared 0.79-0.86 s after it stopped (3 runs; before the marker: cleared after 1.0 s while it went on,
+  18 of 20 statuses said nobody); on the face 0.01-0.03 s, kept, cleared 0.6-0.9 s after.
+  RC_CHANNELS samples are compared with what was sent up to their arrival, not only up to their vehicle stamp: a
+  stamp mapped from a SITL's time_boot_ms can be early (once, on the real SITL, the bridge's own newest throttle was
+  flagged as another pilot's during a dive).
 - Arming only on explicit request: the controller's `arm` asks the bridge
   (`phtrack/<v>/bridge/control`), which first sends neutral sticks until RC_CHANNELS shows
   them (ArduSub refuses to arm with sticks off neutral, "Arm: Yaw (RC4) is not neutral"),

@@ -462,6 +462,8 @@ class ArduSubFace:
         now = time.monotonic()
         src = m.get_srcSystem()
         gcs = src == self.p["MAV_GCS_SYSID"]
+        if self._reboot_at is not None:
+            return  # rebooting: AP_Vehicle::reboot processes no MAVLink during its delay
         with self._lock:
             if kind == "HEARTBEAT":
                 if gcs:  # GCS_MAVLINK::handle_heartbeat -> sysid_mygcs_seen
@@ -559,9 +561,16 @@ class ArduSubFace:
         nxt = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
-            if self._reboot_at is not None and now >= self._reboot_at:
-                self._reboot()
-                nxt = time.monotonic()
+            if self._reboot_at is not None:
+                # AP_Vehicle::reboot: safety forced on (motors stopped), then a 200 ms delay in which the main loop does
+                # not run (no telemetry, no failsafes) and no MAVLink is processed; then the process starts afresh
+                self.forces = (0.0,) * len(self.thrusters)
+                if now >= self._reboot_at:
+                    self._reboot()
+                    nxt = time.monotonic()
+                    continue
+                nxt += 1.0 / LOOP_HZ
+                time.sleep(max(0.0, nxt - time.monotonic()))
                 continue
             try:
                 _, x = self.state_fn()
