@@ -86,7 +86,9 @@ RC_CHANNELS_OVERRIDE (or MANUAL_CONTROL) pilot input; ArduSub's own safety stays
   `other_pilot` in bridge/status says what was seen, kept 0.5 s after the last such sample, an event
   on each change. Arming with `other_pilot` set: refused while the marker (written by the
   arming's neutral sticks) is overwritten, else the flag is taken as a value left over and
-  cleared. With `command = "manual"` the bridge's own MANUAL_CONTROL sets channel 7 too: the marker
+  cleared. Until the bridge first sends pilot input (and again after a vehicle reboot) channel 7 holds what it held
+  (ArduSub's 1500 from boot): a centred joystick shows only from then on (one off centre at once, as before).
+  With `command = "manual"` the bridge's own MANUAL_CONTROL sets channel 7 too: the marker
   is written once when it falls silent, and while it sends only the share of samples shows another
   pilot. A second GCS's centred MANUAL_CONTROL at 25 Hz against the controller driving (bench/sitl_bridge_checks.py,
   tests/test_bridge.py): on the real ArduSub SITL detected in 0.013-0.015 s, in every bridge/status for the 10 s it
