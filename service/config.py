@@ -375,6 +375,9 @@ class RunawayConfig:
     away_m: float  # farther from the goal than the law's reference is (from the reference, when streamed) by this ...
     away_s: float  # ... for this long, s
     saturated_s: float  # saturated without a break this long, s (0: not watched)
+    oscillation_fraction: float  # a DOF's velocity reversing after a peak above its envelope limit times this ...
+    oscillation_count: int  # ... this many times ...
+    oscillation_window_s: float  # ... within this long, s
     action: str  # "neutral" | "hold" (ArduSub ALT_HOLD, via the bridge) | "surface" (ArduSub SURFACE, via the bridge)
 
 
@@ -401,6 +404,7 @@ class AllocationConfig:
     condition_after_s: float  # saturated this long before the governor slows the reference
     slow_down_s: float  # saturated, the governor takes the reference's speed limits from full to zero in this, s
     speed_up_s: float  # not saturated, it gives them back over this, s
+    integral_bleed: bool  # as the reference slows, z3's gain since it last rested shrinks with the model's drag (core._bleed)
 
 
 @dataclass(frozen=True)
@@ -607,7 +611,10 @@ def load_daemon(path: str | Path) -> DaemonConfig:
     )
     envelope = _envelope(doc.sub("envelope"), refm, r, four)
     a = doc.sub("allocation")
-    a.check_keys({"mode", "priority", "antiwindup", "condition_after_s", "slow_down_s", "speed_up_s"})
+    a.check_keys({"mode", "priority", "antiwindup", "condition_after_s", "slow_down_s", "speed_up_s", "integral_bleed"})
+    bleed = a.get("integral_bleed")
+    if not isinstance(bleed, bool):
+        raise a.error("integral_bleed", f"must be true or false, got {bleed!r}")
     priority = a.get("priority")
     if (not isinstance(priority, list) or not all(isinstance(d, str) for d in priority)
             or sorted(priority) != sorted(vehicle.dof)):
@@ -616,7 +623,7 @@ def load_daemon(path: str | Path) -> DaemonConfig:
                              antiwindup=choice(a, "antiwindup", ("freeze", "none")),
                              condition_after_s=a.number("condition_after_s", 0.0, 10.0),
                              slow_down_s=a.number("slow_down_s", 0.0, 60.0, lo_open=True),
-                             speed_up_s=a.number("speed_up_s", 0.0, 60.0, lo_open=True))
+                             speed_up_s=a.number("speed_up_s", 0.0, 60.0, lo_open=True), integral_bleed=bleed)
     rc = doc.sub("rc")
     rc.check_keys({"frame", "motor_dead_zone_us", "thrust_scale", "reverse"})
     rev = rc.get("reverse")
@@ -647,10 +654,17 @@ def load_daemon(path: str | Path) -> DaemonConfig:
         raise op.error("on_loss", f"\"surface\" needs a vehicle with heave; {vehicle_file} has {', '.join(vehicle.dof)} "
                        "(use continue or hold)")
     ra = doc.sub("runaway")
-    ra.check_keys({"speed_factor", "speed_s", "away_m", "away_s", "saturated_s", "action"})
+    ra.check_keys({"speed_factor", "speed_s", "away_m", "away_s", "saturated_s", "oscillation_fraction", "oscillation_count",
+                   "oscillation_window_s", "action"})
+    count = ra.number("oscillation_count", 2, 1000)
+    if count != int(count):
+        raise ra.error("oscillation_count", f"must be a whole number, got {count!r}")
     runaway = RunawayConfig(speed_factor=ra.number("speed_factor", 1.0, 10.0), speed_s=ra.number("speed_s", 0.0, 60.0),
                             away_m=ra.number("away_m", 0.0, 1000.0, lo_open=True), away_s=ra.number("away_s", 0.0, 60.0),
-                            saturated_s=ra.number("saturated_s", 0.0, 600.0), action=choice(ra, "action", RUNAWAY_ACTIONS))
+                            saturated_s=ra.number("saturated_s", 0.0, 600.0),
+                            oscillation_fraction=ra.number("oscillation_fraction", 0.0, 10.0, lo_open=True),
+                            oscillation_count=int(count), oscillation_window_s=ra.number("oscillation_window_s", 0.0, 600.0, lo_open=True),
+                            action=choice(ra, "action", RUNAWAY_ACTIONS))
     if runaway.action != "neutral" and ctl_sec.get("output") != "rc":
         raise ra.error("action", f"{runaway.action!r} is an ArduSub mode the MAVLink bridge sets: it needs output = \"rc\" "
                        "(with thruster output the safe action is neutral)")

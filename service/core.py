@@ -72,6 +72,7 @@ class CoreConfig:
     operator: OperatorConfig = OperatorConfig(0.0, "continue", 1.0)  # the daemon's is its file's; a hand-built one: not watched
     runaway: RunawayConfig | None = None  # the runaway monitor ([runaway]); None: not watched (a hand-built config)
     slow_down_s: float = 1.0  # s: saturated, the governor takes the reference's speed limits from full to zero in this
+    integral_bleed: bool = False  # as the reference slows, z3's gain since it last rested shrinks with the model's drag
     speed_up_s: float = 2.0  # s: not saturated, it gives them back over this
 
     @property
@@ -139,6 +140,10 @@ class CoreState:
     safe_action: str | None = None  # the runaway's [runaway] action while in that FAILSAFE (the bridge acts on it)
     away_t0: float = math.inf  # since when the vehicle has been away_m farther from the goal than its reference
     fast_t0: float = math.inf  # since when it has been faster than the runaway's speed limits
+    swing: tuple = ()  # per DOF (N, E, (D,) yaw; earth frame): (direction -1/0/1, peak speed since it last reversed)
+    reversals: tuple[float, ...] = ()  # times of the recent reversals of a DOF's velocity after a peak over the limit
+    z3_rest: tuple[float, ...] | None = None  # K3 z3 when the reference last rested, earth frame (N, E rotated): the bleed's floor
+    drag_prev: tuple[float, ...] = ()  # the model's drag magnitude per DOF at the reference's velocity, last tick
 
 
 @dataclass(frozen=True)
@@ -433,6 +438,33 @@ def _too_fast(nu, env: Envelope, f: float) -> str | None:
     return None
 
 
+def _oscillation(s: CoreState, nav: Nav, env: Envelope, rc: RunawayConfig, now: float) -> tuple[tuple, tuple, str | None]:
+    """Reversals of the vehicle's velocity in any DOF (earth N, E, (D,) yaw rate) after a peak above the envelope's
+    limit times oscillation_fraction: (swing, reversals, why) -> why once oscillation_count of them fall within
+    oscillation_window_s. A goto has none (it arrives without overshoot at that speed); a loop driven beyond its
+    certificate (a vehicle with 4x the thrust the gains are for) chatters at about 1 Hz and has several a second."""
+    eta, nu = nav.eta, nav.nu
+    c, sn = math.cos(eta[-1]), math.sin(eta[-1])
+    vel = (c * nu[0] - sn * nu[1], sn * nu[0] + c * nu[1], *nu[2:])
+    lims = (env.v_max, env.v_max, env.r_max) if len(nu) == 3 else (env.v_max, env.v_max, env.heave_v_max, env.r_max)
+    swing = s.swing or ((0, 0.0),) * len(vel)
+    out, reversals, why = [], s.reversals, None
+    for i, (v, lim, (sign, peak)) in enumerate(zip(vel, lims, swing)):
+        lim = lim * rc.oscillation_fraction  # type: ignore[operator]
+        now_sign = 1 if v > 0.25 * lim else (-1 if v < -0.25 * lim else 0)  # a band: noise is not a reversal
+        if now_sign and now_sign != sign:
+            if sign and peak >= lim:
+                reversals = (*reversals, now)
+            out.append((now_sign, abs(v)))
+        else:
+            out.append((sign, max(peak, abs(v))))
+    if reversals and now - reversals[0] > rc.oscillation_window_s:
+        reversals = tuple(t for t in reversals if now - t <= rc.oscillation_window_s)
+    if len(reversals) >= rc.oscillation_count:
+        why = f"runaway: oscillating, {len(reversals)} reversals in {now - reversals[0]:.1f} s"
+    return tuple(out), reversals, why
+
+
 def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> CoreState:
     """The runaway monitor ([runaway]): the last line of defence, whatever the model, the gains and the certificate.
 
@@ -457,10 +489,12 @@ def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> C
         behind = _distance(nav.eta, goal) - _distance(ref, goal)
     away = behind > rc.away_m
     away_t0 = (now if s.away_t0 == math.inf else s.away_t0) if away else math.inf
-    if fast_t0 != s.fast_t0 or away_t0 != s.away_t0:
-        s = replace(s, fast_t0=fast_t0, away_t0=away_t0)
-    why = None
-    if fast and now - fast_t0 >= rc.speed_s:
+    swing, reversals, oscillating = _oscillation(s, nav, cfg.envelope, rc, now)
+    s = replace(s, fast_t0=fast_t0, away_t0=away_t0, swing=swing, reversals=reversals)
+    why = oscillating
+    if why is not None:
+        pass
+    elif fast and now - fast_t0 >= rc.speed_s:
         why = f"runaway: {fast} for {rc.speed_s:g} s"
     elif away and now - away_t0 >= rc.away_s:
         why = (f"runaway: {behind:.2f} m from the reference" if s.source == "reference" else
@@ -470,7 +504,7 @@ def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> C
     if why is None:
         return s
     s = _enter(s, "runaway", now, nav, transitions, why=why)
-    return replace(s, runaway=True, safe_action=rc.action, fast_t0=math.inf, away_t0=math.inf)
+    return replace(s, runaway=True, safe_action=rc.action, fast_t0=math.inf, away_t0=math.inf, swing=(), reversals=())
 
 
 def _extrapolated(sp: ReferenceSample, age: float) -> RefState:
@@ -568,6 +602,36 @@ def _antiwindup(s: CoreState, inp: Inputs, cfg: CoreConfig, z3_dot: Vec3, alloc:
                    ref_scale=scale), integrating
 
 
+def _bleed(s: CoreState, nav: Nav, ref: RefState, p: LawParams) -> CoreState:
+    """As the reference slows down, the part of z3 gained since it last rested shrinks in proportion to the model's
+    drag at the reference's velocity, per DOF ([allocation] integral_bleed).
+
+    Moving, z3 also takes up what the model's drag misses (a vehicle with 3x the file's drag needs 2x more force
+    than the feedforward gives): a force that goes with the speed, not a current. Held as the reference stops, it
+    pushes the vehicle past its goal (12 cm on a 10 m goto). Scaled with the drag it stands for, it is gone when
+    the reference rests, and z3 is back at its value from before the move (the current; rotated with the heading,
+    as an earth-fixed force): no overshoot, and a constant disturbance is still removed. On a constant-speed leg
+    and at rest it does nothing, so the certificate's linearisations are untouched."""
+    psi = nav.eta[-1]
+    c, sn = math.cos(psi), math.sin(psi)
+    rv = ref.vel
+    nu_r = (c * rv[0] + sn * rv[1], -sn * rv[0] + c * rv[1], *rv[2:])  # nu* = J^T eta*'
+    lin, spd = p.D_lin[0], p.D_spd[0]
+    drag = tuple(a * abs(v) + b * v * v for a, b, v in zip(lin, spd, nu_r))
+    g3 = [k * z for k, z in zip(p.K3, s.z3)]
+    if max(map(abs, rv)) < 1e-3 and max(map(abs, ref.acc)) < 1e-3 or s.z3_rest is None:  # at rest: the floor
+        rest = list(g3)
+        rest[0], rest[1] = c * g3[0] - sn * g3[1], sn * g3[0] + c * g3[1]
+        return replace(s, z3_rest=tuple(rest), drag_prev=drag)
+    if not s.drag_prev or all(a >= b for a, b in zip(drag, s.drag_prev)):
+        return replace(s, drag_prev=drag)
+    e = s.z3_rest
+    floor = [c * e[0] + sn * e[1], -sn * e[0] + c * e[1], *e[2:]]
+    z3 = tuple((f + (g - f) * (d / dp if d < dp else 1.0)) / k if dp > 0.0 else z
+               for f, g, d, dp, k, z in zip(floor, g3, drag, s.drag_prev, p.K3, s.z3))
+    return replace(s, z3=z3, drag_prev=drag)
+
+
 def _track(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list):
     """ACTIVE/HOLD: reference (eqs 9-12), law (eqs 19, 22-26), blend, allocation, anti-windup (eq 23) -> (state, tau_c, hdz, alloc, pwm, integrating)."""
     nav = inp.nav
@@ -584,6 +648,8 @@ def _track(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list):
         tau_c, hdz, demand = cfg.zero, 0.0, cfg.zero
     alloc, pwm = _deliver(cfg, demand)
     s, integrating = _antiwindup(s, inp, cfg, o.z3_dot, alloc, k, ref, plan, elapsed)
+    if cfg.integral_bleed and s.source == "goal":
+        s = _bleed(s, nav, ref, cfg.law)  # type: ignore[arg-type]
     return s, tau_c, hdz, alloc, pwm, integrating
 
 
@@ -647,5 +713,6 @@ def make_core_config(cfg, law: LawParams | None = None, min_nav_rate_hz: float =
         operator=cfg.operator,
         runaway=cfg.runaway,
         slow_down_s=a.slow_down_s,
+        integral_bleed=a.integral_bleed,
         speed_up_s=a.speed_up_s,
     )

@@ -114,7 +114,7 @@ _CACHE: dict = {}
 
 def _load(path):
     if path not in _CACHE:
-        _CACHE[path] = load_daemon(path) if "controller" in str(path) else load_sim(path)
+        _CACHE[path] = load_daemon(path) if "[controller]" in path.read_text() else load_sim(path)
     return _CACHE[path]
 
 
@@ -154,18 +154,19 @@ def _random_cases(n: int, seed: int) -> list:
     cases = []
     for _ in range(n):
         goal = (rng.uniform(-12, 12), rng.uniform(-12, 12), rng.uniform(2.0, 14.0), math.radians(rng.uniform(-180, 180)))
-        gain, drag, thrust = math.exp(rng.uniform(math.log(0.25), math.log(8.0))), rng.uniform(0.1, 3.0), rng.uniform(0.25, 1.0)
+        gain = math.exp(rng.uniform(math.log(0.25), math.log(8.0)))  # delivered / commanded: the thrusters' scale
+        mass, drag = math.exp(rng.uniform(math.log(0.5), math.log(2.0))), rng.uniform(0.1, 3.0)
         start = (0.0, 0.0, 8.0, rng.uniform(-180, 180))
         cases.append((BLUEROV2, BLUEROV2_SIM, start, [(0.5, goal)], 60.0,
-                      {"mass_scale": 1.0 / gain, "damping_scale": drag, "thrust_scale": thrust, "thruster_tau_s": 0.02}))
+                      {"mass_scale": mass, "damping_scale": drag, "thrust_scale": gain, "thruster_tau_s": 0.02}))
     return cases
 
 
 def test_the_distance_to_the_goal_eventually_decreases_or_the_daemon_failed_safe():
-    """Random goals (translation and heading change together, any direction), a plant gain of 0.25x-8x (the vehicle's
-    mass 1/gain of the file's), drag 0.1x-3x of the file's and thrust limits down to a quarter, with the shipped
-    BlueROV2 gains: each run ends at the goal, or still closing on it, or with the daemon in FAILSAFE (a runaway).
-    Never going away while ACTIVE."""
+    """Random goals (translation and heading change together, any direction), a plant gain of 0.25x-8x (every
+    thruster's force and limit that many times the file's: down to a quarter), mass 0.5x-2x and drag 0.1x-3x of the
+    file's, with the shipped BlueROV2 gains: each run ends at the goal, or still closing on it, or with the daemon in
+    FAILSAFE (a runaway). Never going away while ACTIVE."""
     bad = []
     for r in fly_all(_random_cases(16, seed=22)):
         why = _judge(r)
@@ -187,3 +188,92 @@ def _judge(r) -> str | None:
         return None
     last, before = d[t > t[-1] - 5.0], d[(t > t[-1] - 10.0) & (t <= t[-1] - 5.0)]
     return None if last.max() < before.min() else f"ACTIVE, not closing: {d[-1]:.3f} m, last 5 s max {last.max():.3f}"
+
+
+# ----------------------------------------------------------------------------- issue 22's manoeuvres
+# On ArduSub SITL's vehicle (with the gains shipped for it) and on the BlueROV2 file's vehicle made heavier, lighter,
+# draggier, slicker, weaker and stronger (with the BlueROV2 gains): 10 m gotos in 8 directions, each with a 90 degree
+# heading change, the L-path of the issue, a dive from the surface to 10 m. Each arrives (no overshoot over 5 cm, a
+# path under 1.2x the straight line) or fails safe within 3 s of going wrong; none keeps going.
+
+SITL_CONTROLLER = ROOT / "configs" / "controller.ardusub_sitl_4dof.toml"
+VEHICLES = {
+    "sitl": (SITL_CONTROLLER if SITL_CONTROLLER.exists() else BLUEROV2, SITL_SIM, {}),
+    "mass 0.5x": (BLUEROV2, BLUEROV2_SIM, {"mass_scale": 0.5}),
+    "mass 2x": (BLUEROV2, BLUEROV2_SIM, {"mass_scale": 2.0}),
+    "drag 0.15x": (BLUEROV2, BLUEROV2_SIM, {"damping_scale": 0.15}),
+    "drag 3x": (BLUEROV2, BLUEROV2_SIM, {"damping_scale": 3.0}),
+    "thrust 0.5x": (BLUEROV2, BLUEROV2_SIM, {"thrust_scale": 0.5}),
+    "thrust 2x": (BLUEROV2, BLUEROV2_SIM, {"thrust_scale": 2.0}),
+    "thrust 4x": (BLUEROV2, BLUEROV2_SIM, {"thrust_scale": 4.0}),
+}
+L_LEG2_T = 30.0  # s: the L-path's second goto, after the first has arrived (ArduSub GUIDED: 13.3 s)
+
+
+def _manoeuvres(controller, sim, changes) -> list:
+    """(case, kind): the 8 gotos, the L-path, the dive; cases as fly_case takes them."""
+    out = []
+    for k in range(8):
+        a = k * math.pi / 4
+        goal = (10.0 * math.cos(a), 10.0 * math.sin(a), 10.0, math.radians(90.0))
+        out.append(((controller, sim, (0.0, 0.0, 10.0, 0.0), [(0.5, goal)], 45.0, changes), f"goto {math.degrees(a):.0f} deg"))
+    l_path = [(0.5, (8.0, 0.0, 10.0, 0.0)), (L_LEG2_T, (8.0, 6.0, 10.0, math.radians(90.0)))]
+    out.append(((controller, sim, (0.0, 0.0, 10.0, 0.0), l_path, L_LEG2_T + 30.0, changes), "L-path"))
+    out.append(((controller, sim, (0.0, 0.0, 0.0, 0.0), [(0.5, (0.0, 0.0, 10.0, 0.0))], 45.0, changes), "dive"))
+    return out
+
+
+def _legs(r):
+    """(start, goal, t0, t1) of each leg of a flight: the start pose, then each setpoint's goal until the next."""
+    start, sps = r["case"][2], r["case"][3]
+    pose = (*start[:-1], math.radians(start[-1]))
+    legs = []
+    for i, (t0, goal) in enumerate(sps):
+        t1 = sps[i + 1][0] if i + 1 < len(sps) else math.inf
+        legs.append((pose, goal, t0, t1))
+        pose = goal
+    return legs
+
+
+def _verdict(r) -> str | None:
+    """Why a flight neither arrived nor failed safe in time, or None."""
+    t, x = r["t"], r["x"]
+    ts = r["failsafe_t"]
+    for start, goal, t0, t1 in _legs(r):
+        span = (t >= t0) & (t < min(t1, ts if ts is not None else math.inf))
+        p = x[span, :3]
+        if not len(p):
+            continue
+        line = np.subtract(goal[:3], start[:3])
+        length = float(np.linalg.norm(line))
+        past = (p - np.asarray(goal[:3])) @ (line / length)  # > 0: beyond the goal along the way
+        over = np.flatnonzero(past > 0.05)
+        if ts is not None:  # failed safe: it must be a runaway, stopped within 3 s of going wrong
+            if not r["reasons"][-1].startswith("runaway"):
+                return f"FAILSAFE: {r['reasons'][-1]}"
+            fast = np.flatnonzero(np.hypot(x[span, 4], x[span, 5]) > 1.0)  # beyond the envelope's v_max
+            wrong = min([t[span][i[0]] for i in (over, fast) if len(i)], default=ts)
+            if ts - wrong > 3.0:
+                return f"failed safe {ts - wrong:.1f} s after going wrong (at {wrong:.1f} s)"
+            return None
+        if len(over):
+            return f"overshoot {past.max() * 100:.1f} cm past the goal at {t[span][over[0]]:.1f} s"
+        walked = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+        if walked > 1.2 * length:
+            return f"path {walked:.2f} m, {walked / length:.2f}x the straight line"
+        if t1 == math.inf or span.sum() == 0:
+            end = p[-1]
+            if math.dist(end, goal[:3]) > 0.05 or abs(math.remainder(x[span][-1, 3] - goal[3], 2 * math.pi)) > math.radians(2.0):
+                return f"not arrived: {math.dist(end, goal[:3]):.3f} m, ended {r['modes'][-1]} {r['reasons'][-1]}"
+        elif math.dist(p[-1], goal[:3]) > 0.05:
+            return f"leg to {goal[:3]} not arrived before the next: {math.dist(p[-1], goal[:3]):.3f} m"
+    return None
+
+
+@pytest.mark.parametrize("vehicle", list(VEHICLES))
+def test_issue_22s_manoeuvres_arrive_or_fail_safe(vehicle):
+    controller, sim, changes = VEHICLES[vehicle]
+    flights = _manoeuvres(controller, sim, changes)
+    results = fly_all([c for c, _ in flights])
+    bad = [(kind, why) for (_, kind), r in zip(flights, results) if (why := _verdict(r))]
+    assert not bad, bad
