@@ -166,13 +166,15 @@ def vertical_outputs(throttle: float, roll: float = 0.0, pitch: float = 0.0, fra
 
 
 def motor_pwm(output: float) -> int:
-    """AP_Motors6DOF output_to_motors: 1500 + 400 * output (MOT_PWM_MIN/MAX 1100/1900)."""
-    return int(round(RC_TRIM + STICK_US * max(-1.0, min(1.0, output))))
+    """AP_Motors6DOF output_to_motors: calc_thrust_to_pwm = constrain_int16(1500 + 400 * output, 1100, 1900), the
+    float truncated towards zero by the conversion to int16 (not rounded)."""
+    return int(RC_TRIM + STICK_US * max(-1.0, min(1.0, output)))
 
 
 def thrust(pwm: float, k: float) -> float:
-    """SIM_Submarine (as issue 10 reports it): k * o * |o|, o = (pwm - 1500) / 400, zero in the dead zone."""
-    if abs(pwm - RC_TRIM) < DEAD_ZONE_US or not (1000 < pwm < 2000):
+    """SIM_Submarine::calculate_forces: k * o * |o|, o = (pwm - 1500) / 400, zero in the dead zone 1475-1525 us, its
+    ends included (it thrusts only for pwm < 1475 or pwm > 1525)."""
+    if abs(pwm - RC_TRIM) <= DEAD_ZONE_US or not (1000 < pwm < 2000):
         return 0.0
     o = (pwm - RC_TRIM) / STICK_US
     return k * o * abs(o)

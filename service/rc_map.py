@@ -9,7 +9,7 @@ mixing turns the inputs into one output per motor (`AP_Motors6DOF::setup_motors`
 dead zone (the T200's curve; ArduPilot's `SIM_Submarine.cpp` as of 2025 models it as
 k o |o|, zero for 1475 < pwm < 1525):
 
-    T_i(o) = k+_i o^2 (o >= dz),  -k-_i o^2 (o <= -dz),  0 otherwise,   dz = 25/400
+    T_i(o) = k+_i o^2 (o > dz),  -k-_i o^2 (o < -dz),  0 otherwise,   dz = 25/400
 
 so the wrench the sticks deliver is  tau(s) = A T(F s),  A the thrust configuration of
 the motors (wrench per newton along each motor's positive direction). This module
@@ -154,9 +154,9 @@ def motor_outputs(sticks, m: RcMap) -> tuple[float, ...]:
 
 def thrust(o: float, k_pos: float, k_neg: float, dead_zone: float) -> float:
     """A motor's thrust (N) at output o in [-1, 1]: quadratic, zero inside the dead zone."""
-    if o >= dead_zone:
+    if o > dead_zone:  # SIM_Submarine: no thrust at the dead zone's ends either
         return k_pos * o * o
-    if o <= -dead_zone:
+    if o < -dead_zone:
         return -k_neg * o * o
     return 0.0
 

@@ -53,7 +53,9 @@ def test_axes_and_signs_follow_the_frame_factors():
 
 
 def test_dead_zone_and_quadratic_curve():
-    assert face.thrust(1510, 50.0) == 0.0 and face.thrust(1476, 50.0) == 0.0 and face.thrust(1525, 50.0) > 0.0
+    # SIM_Submarine thrusts only for pwm < 1475 or pwm > 1525: both ends of the dead zone give nothing
+    assert face.thrust(1510, 50.0) == 0.0 and face.thrust(1475, 50.0) == 0.0 and face.thrust(1525, 50.0) == 0.0
+    assert face.thrust(1526, 50.0) > 0.0 and face.thrust(1474, 50.0) < 0.0
     assert face.thrust(1700, 40.0) == pytest.approx(40.0 * 0.25) and face.thrust(1100, 40.0) == pytest.approx(-40.0)
     # sticks 1510 us: the motors move 10 us, inside the dead zone: no force
     pwm = [face.motor_pwm(o) for o in face.motor_outputs(0.0, face.norm_input(1510), 0.0)]

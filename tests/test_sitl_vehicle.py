@@ -209,9 +209,6 @@ def test_full_sticks_in_numbers(sitl4):
         assert tau[index] == pytest.approx(want, rel=1e-5)
 
 
-@pytest.mark.xfail(reason="the face's thrust() gives k (25/400)^2 = 0.2 N at 1475 and 1525 us; SIM_Submarine's "
-                          "dead zone includes both ends (pwm < 1475 || pwm > 1525): plant_sim/ardusub_face.py is not "
-                          "this file's owner's to change", strict=False)
 @pytest.mark.parametrize("pwm", (1475, 1525))
 def test_dead_zone_ends_give_no_thrust(sitl4, pwm):
     tau = plant_wrench(sitl4, face_thruster_forces({"forward": pwm}, sitl4.vehicle.thrusters, "vectored_6dof"))
