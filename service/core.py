@@ -485,7 +485,7 @@ def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> C
     if s.source == "reference":
         behind = _distance(nav.eta, ref)
     else:
-        goal = s.goal or nav.eta
+        goal = _goal_of(s, nav, cfg.envelope)
         behind = _distance(nav.eta, goal) - _distance(ref, goal)
     away = behind > rc.away_m
     away_t0 = (now if s.away_t0 == math.inf else s.away_t0) if away else math.inf
@@ -548,10 +548,21 @@ def _ref_steps(state: RefState, goal: Vec3, cfg: CoreConfig, elapsed: float, spe
     return state
 
 
+def _goal_of(s: CoreState, nav: Nav, env: Envelope):
+    """The goal the reference heads for: the goal, or the vehicle's pose without one, its depth within the envelope's
+    [depth_min_m, depth_max_m] (4 DOF). Setpoints outside are refused, but a hold where the vehicle is (arming at the
+    surface, a hold after a failsafe) is not a setpoint: the limits hold the vehicle, not only its goals."""
+    goal = s.goal or nav.eta
+    if len(goal) == 4 and env.depth_min_m is not None and not env.depth_min_m <= goal[2] <= env.depth_max_m:  # type: ignore[operator]
+        goal = (goal[0], goal[1], min(max(goal[2], env.depth_min_m), env.depth_max_m), goal[3])  # type: ignore[type-var]
+    return goal
+
+
 def _modelled(s: CoreState, nav: Nav, cfg: CoreConfig, elapsed: float) -> RefState:
     """The reference model over `elapsed` towards the goal (eta*, eta*', eta*'' of eqs 9-12), its speed limits
     lowered by the governor (s.ref_scale)."""
-    return _ref_steps(s.ref or RefState.at_rest(nav.eta), s.goal or nav.eta, cfg, elapsed, s.goal_speed, s.ref_scale)
+    return _ref_steps(s.ref or RefState.at_rest(nav.eta), _goal_of(s, nav, cfg.envelope), cfg, elapsed, s.goal_speed,
+                      s.ref_scale)
 
 
 def _reference(s: CoreState, inp: Inputs, cfg: CoreConfig, elapsed: float) -> tuple[CoreState, RefState, RefState]:
@@ -595,7 +606,7 @@ def _antiwindup(s: CoreState, inp: Inputs, cfg: CoreConfig, z3_dot: Vec3, alloc:
         # (_replanned). Not on a single saturated tick: a noisy measurement would kick it.
         if run >= cfg.condition_ticks:
             scale = max(0.0, scale - elapsed / cfg.slow_down_s)
-            ref = plan = _replanned(inp.nav, ref, s.goal or inp.nav.eta, cfg.refm, scale)  # type: ignore[arg-type]
+            ref = plan = _replanned(inp.nav, ref, _goal_of(s, inp.nav, cfg.envelope), cfg.refm, scale)  # type: ignore[arg-type]
         elif scale < 1.0:
             scale = min(1.0, scale + elapsed / cfg.speed_up_s)
     return replace(s, ref=ref, plan=plan, z3=z3, last_tau=alloc.tau, saturated_run=run, saturated_t0=sat_t0,

@@ -277,3 +277,12 @@ def test_issue_22s_manoeuvres_arrive_or_fail_safe(vehicle):
     results = fly_all([c for c, _ in flights])
     bad = [(kind, why) for (_, kind), r in zip(flights, results) if (why := _verdict(r))]
     assert not bad, bad
+
+
+def test_arming_at_the_surface_holds_at_the_envelopes_minimum_depth(bluerov2, sitl):
+    """Issue 22: the envelope's depth limits hold the vehicle, not only goals: a hold where the vehicle floats (SITL's
+    vehicle at D = 0.127 m) holds at depth_min_m (0.5 m) instead, never at the surface."""
+    f = fly(bluerov2, sitl.vehicle, chain_for(sitl, step_hz=500.0), (0.0, 0.0, 0.0, 0.0), [], 20.0)
+    d_min = bluerov2.envelope.depth_min_m
+    assert f.x[0, 2] < d_min and set(f.modes[1:]) == {modes.HOLD}
+    assert abs(f.x[-1, 2] - d_min) < 0.01 and np.all(f.x[f.t > 10.0, 2] > d_min - 0.02), f.x[-1, 2]
