@@ -163,9 +163,15 @@ def relabel_with_vehicle_input(data: np.ndarray, seen_rc: list[tuple[float, int]
     return out
 
 
+def _float(v: float) -> str:
+    """A TOML float (6 digits): 0 is written 0.0, as every other entry of the file's matrices."""
+    t = f"{v:.6g}"
+    return t if any(c in t for c in ".en") else t + ".0"
+
+
 def _diag(values) -> str:
     n = len(values)
-    return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" if i == j else "0.0" for j in range(n)) + "]"
+    return "[" + ", ".join("[" + ", ".join(_float(v) if i == j else "0.0" for j in range(n)) + "]"
                            for i, v in enumerate(values)) + "]"
 
 

@@ -19,6 +19,11 @@ input delay d = l T + m (fractional: two-part input matrices, the state augmente
 controller outputs still in flight; for this LTI loop a measurement delay is the same) as
 P0 + g P1; `worst_radius` takes the worst over a log grid of g refined near its worst.
 With d = 0 and g = 1 the map is the one above, bit for bit. See docs/law.md.
+
+Issue 22: the loop about steady motion too (`Speeds`, `motions`), with the reference moving with the vehicle, for a
+plant whose drag is k_d and whose mass matrix is k_m times the file's, the law's integral state at its equilibrium
+there (`worst_case`; docs/law.md, "The certificate at speed, over drag and mass"). `certify` takes the ranges and
+the speeds; with drag_range = mass_range = (1, 1) and no speed it is the certificate about rest, bit for bit.
 """
 
 from __future__ import annotations

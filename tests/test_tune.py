@@ -534,3 +534,31 @@ def test_cli_bad_range_exits_2(args, option, capsys):
     code = _cli_in_process(["tune", "--vehicle", str(PAPER_VEHICLE), *args])
     out, err = capsys.readouterr()
     assert code == 2 and option in err and out == "", (out, err)
+
+
+def test_the_shipped_ardusub_sitl_controller_is_certified_as_it_says():
+    """configs/controller.ardusub_sitl_4dof.toml (tune on the identified SITL vehicle, 50 Hz, 35 ms): certified over its
+    plant gain, drag and mass ranges at steady motion up to 1.25 x its reference's limits, with the 50 % delay margin,
+    and the reference form of the drag term; its bridge file names the same bus prefix and vehicle."""
+    import tomllib
+
+    from service.allocation import make_allocator
+    from service.stability import SPEED_MARGIN, certified_speed, reach_of, worst_case
+
+    path = ROOT / "configs" / "controller.ardusub_sitl_4dof.toml"
+    cfg = load_daemon(path)
+    c, v = cfg.controller, cfg.vehicle
+    assert (cfg.nav_rate_hz, c.nav_delay_s, c.plant_gain, c.drag_range, c.mass_range) == (50.0, 0.035, (0.5, 2.0),
+                                                                                          (0.1, 3.0), (0.5, 2.0))
+    assert c.gains.drag_at == "reference" and v.name == "ardusub_sitl_4dof_identified"
+    reach = reach_of(make_allocator(v.thrusters, dof=v.dof))
+    speed = certified_speed(cfg.reference_model, SPEED_MARGIN)
+    cert = certify(v.model, c.gains, 50.0, delay_s=c.nav_delay_s, gain_range=c.plant_gain, drag_range=c.drag_range,
+                   mass_range=c.mass_range, speed=speed, reach=reach)
+    print(f"\n{path.name}: radius {cert.spectral_radius:.5f} at gain {cert.worst_gain:.3g}, drag {cert.worst_drag:.3g}, mass "
+          f"{cert.worst_mass:.3g}, nu {cert.worst_motion}; speed {speed}")
+    assert cert.stable
+    assert worst_case(v.model, c.gains, 50.0, 1.5 * c.nav_delay_s, c.plant_gain, c.drag_range, c.mass_range, speed,
+                      reach).spectral_radius < 1.0
+    bridge = tomllib.loads((ROOT / "configs" / "bridge.ardusub_sitl_4dof.toml").read_text())["bridge"]
+    assert bridge["name"] == cfg.name and (path.parent / bridge["vehicle"]).resolve() == v.path.resolve()
