@@ -327,7 +327,7 @@ def identify(url: str, step_pwm: int, step_s: float, rc: RcMap, rate_hz: float =
             depth_m = max(depth_m, float(state["z"]))  # deeper already: hold it there, do not rise to it
             settle_at(depth_m, "diving")
         say(f"identify: armed; {len(dofs)} DOFs x 4 steps of {step_s:g} s at +-{step_pwm} us")
-        fits = {}
+        fits, recorded = {}, []
         min_heave_depth = None
         for name, ch in dofs:
             rows, seen_rc = [], []
@@ -360,6 +360,11 @@ def identify(url: str, step_pwm: int, step_s: float, rc: RcMap, rate_hz: float =
                         rows.append((m.time_boot_ms / 1000.0, force, nu[dof]))
                         if name == "heave":
                             min_heave_depth = m.z if min_heave_depth is None else min(min_heave_depth, m.z)
+            recorded.append((name, ch, dof, rows, seen_rc))
+        # fitted once the steps are over: a fit between two DOFs' steps sent no pilot input for as long as it took,
+        # and a loaded machine took ArduSub's FS_PILOT_TIMEOUT (3 s) to fit, which disarms
+        conn.mav.rc_channels_override_send(target, 1, *rc_override(NEUTRAL8))
+        for name, ch, dof, rows, seen_rc in recorded:
             data, dropped = in_time_order(rows)
             if len(data) < 20:
                 raise IdentifyError(f"only {len(data)} navigation samples during the {name} steps: too few to fit")

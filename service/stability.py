@@ -892,6 +892,7 @@ def worst_case(model: VesselModel, gains: Gains, rate_hz: float, delay_s: float 
 
 
 _MIN_RATES: dict = {}
+ROBUST_SCAN_X = 4.0  # the minimum stable rate at speed is scanned up to this many times the rate certified
 
 
 def _cached_min_rate(key, scan):
@@ -944,7 +945,7 @@ def certify(model: VesselModel, gains: Gains, rate_hz: float, *, delay_s: float 
     the ranges existed: the map is affine in g and built once per rate. Otherwise every point has its own
     linearisation (`worst_case`); the minimum stable rate and the delay margin are then those of the worst point
     found at `rate_hz` (its motion, drag and mass, over the gain range), not a worst over every point at every
-    rate.
+    rate, and "every rate up" is up to ROBUST_SCAN_X x `rate_hz` (None: not stable at some rate up to there).
     """
     gain_range, drag_range, mass_range = _pair(gain_range), _pair(drag_range), _pair(mass_range)
     if drag_range == mass_range == (1.0, 1.0) and (speed is None or not speed.moving):
@@ -964,10 +965,13 @@ def certify(model: VesselModel, gains: Gains, rate_hz: float, *, delay_s: float 
                                                               gains.Dd.speed)), gains.drag_at,
            float(delay_s), gain_range, fam.nu0, fam.drag, fam.mass, None if reach is None else tuple(a.tobytes() for a in reach))
 
-    def scan():
+    def scan():  # up to ROBUST_SCAN_X x the rate certified: at speed the plant's drag tangent can put the
+        # continuous loop's fastest mode at 50 1/s (3 x the drag on half the mass), and a scan to 20 x that with a 60 ms
+        # delay line took 30-60 s
         return _min_rate(lambda f: fam.worst(f, delay_s, gain_range, refine=False)[0],
                          lambda f: fam.worst(f, delay_s, gain_range)[0],
-                         fam.continuous_eigenvalues(gain_range), 1e6, delay_s) if math.isfinite(w.spectral_radius) else None
+                         fam.continuous_eigenvalues(gain_range), ROBUST_SCAN_X * float(rate_hz),
+                         delay_s) if math.isfinite(w.spectral_radius) else None
 
     dm = None
     if with_delay_margin:
