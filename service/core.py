@@ -465,11 +465,25 @@ def _oscillation(s: CoreState, nav: Nav, env: Envelope, rc: RunawayConfig, now: 
     return tuple(out), reversals, why
 
 
+CLOSING_M_S = 0.02  # m/s: a vehicle closing on its goal faster than this is not going away, however far behind it lags
+
+
+def _closing_speed(nav: Nav, target, d: float) -> float:
+    """How fast (m/s) the vehicle's measured motion closes the distance d to target (N, E, (D)); negative: opening."""
+    if d < 1e-9:
+        return 0.0
+    eta, nu = nav.eta, nav.nu
+    c, sn = math.cos(eta[-1]), math.sin(eta[-1])
+    v = [c * nu[0] - sn * nu[1], sn * nu[0] + c * nu[1]] + ([nu[2]] if len(nu) == 4 else [])
+    return sum(vi * (ti - xi) for vi, ti, xi in zip(v, target[:-1], eta[:-1])) / d
+
+
 def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> CoreState:
     """The runaway monitor ([runaway]): the last line of defence, whatever the model, the gains and the certificate.
 
     While ACTIVE or HOLD: faster than the envelope's limits times speed_factor for speed_s; or farther from the goal
-    than the law's reference is by more than away_m (from the reference itself, when streamed) for away_s; or
+    than the law's reference is by more than away_m (from the reference itself, when streamed) and not closing on
+    it, for away_s (a fast reference leads a vehicle that follows it by more than that); or
     saturated without a break for saturated_s -> FAILSAFE "runaway: ...", latched until an operator's arm, with the
     [runaway] action as the safe output (status `safe_action`: the bridge sets ArduSub's ALT_HOLD or SURFACE for
     hold, surface). The reference never moves away from the goal but to take up a vehicle that has stopped going
@@ -482,12 +496,10 @@ def _runaway(s: CoreState, inp: Inputs, cfg: CoreConfig, transitions: list) -> C
     fast = _too_fast(nav.nu, cfg.envelope, rc.speed_factor)
     fast_t0 = (now if s.fast_t0 == math.inf else s.fast_t0) if fast else math.inf
     ref = s.ref.pos if s.ref is not None else nav.eta
-    if s.source == "reference":
-        behind = _distance(nav.eta, ref)
-    else:
-        goal = _goal_of(s, nav, cfg.envelope)
-        behind = _distance(nav.eta, goal) - _distance(ref, goal)
-    away = behind > rc.away_m
+    target = ref if s.source == "reference" else _goal_of(s, nav, cfg.envelope)
+    d = _distance(nav.eta, target)
+    behind = d if s.source == "reference" else d - _distance(ref, target)
+    away = behind > rc.away_m and _closing_speed(nav, target, d) < CLOSING_M_S
     away_t0 = (now if s.away_t0 == math.inf else s.away_t0) if away else math.inf
     swing, reversals, oscillating = _oscillation(s, nav, cfg.envelope, rc, now)
     s = replace(s, fast_t0=fast_t0, away_t0=away_t0, swing=swing, reversals=reversals)

@@ -36,7 +36,8 @@ from service.envelope import refusal
 from service.law import make_params
 from service.loop import TickLoop
 from service.sdnotify import Notifier
-from service.stability import certify
+from service.allocation import make_allocator
+from service.stability import SPEED_MARGIN, certified_speed, certify, reach_of
 from service.stats import Window
 from service.runtime import configure_logging, limit_malloc_arenas, stop_on_signals
 from service.transport import open_session
@@ -87,19 +88,31 @@ def check_stability(cfg: DaemonConfig, gains=None) -> tuple[str, int]:
     demands); raises StartupError naming the minimum stable rate.
     """
     gains = gains if gains is not None else cfg.controller.gains
-    rates = sorted({cfg.controller.rate_hz, min(cfg.controller.rate_hz, cfg.nav_rate_hz)})
+    nav_rate = min(cfg.controller.rate_hz, cfg.nav_rate_hz)
+    rates = sorted({cfg.controller.rate_hz, nav_rate})
     parts, min_hz = [], 0
     ctl = cfg.controller
     loop = f"{ctl.nav_delay_s * 1e3:g} ms nav delay, plant gain {ctl.plant_gain[0]:g}-{ctl.plant_gain[1]:g}"
+    ranged = ctl.drag_range != (1.0, 1.0) or ctl.mass_range != (1.0, 1.0)
     for rate in rates:
-        c = certify(cfg.vehicle.model, gains, rate, delay_s=ctl.nav_delay_s, gain_range=ctl.plant_gain)
+        # at the nav rate, what the file says it is certified for: its drag and mass ranges, at speed up to the
+        # reference's limits x SPEED_MARGIN (as tune certified it); the control rate about rest (at 200 Hz the
+        # delay line makes the ranges costly, and the nav rate binds)
+        robust = dict(drag_range=ctl.drag_range, mass_range=ctl.mass_range,
+                      speed=certified_speed(cfg.reference_model, SPEED_MARGIN),
+                      reach=reach_of(make_allocator(cfg.vehicle.thrusters, dof=cfg.vehicle.dof))) if ranged and rate == nav_rate else {}
+        c = certify(cfg.vehicle.model, gains, rate, delay_s=ctl.nav_delay_s, gain_range=ctl.plant_gain, **robust)
         if not c.stable:
             fmin = "no rate" if c.min_stable_rate_hz is None else f"{c.min_stable_rate_hz} Hz"
+            where = (f", drag {c.worst_drag:.3g}x, mass {c.worst_mass:.3g}x, nu {list(c.worst_motion)}"
+                     if robust and c.worst_motion is not None else "")
             raise StartupError(
-                f"{cfg.path}: unstable at {rate:g} Hz with {loop} (worst spectral radius {c.spectral_radius:.4f} "
-                f"at gain {c.worst_gain:.3g}); these gains need at least {fmin} for the control and nav rates")
+                f"{cfg.path}: unstable at {rate:g} Hz with {loop}{', drag ' + str(list(ctl.drag_range)) + ', mass ' + str(list(ctl.mass_range)) if robust else ''} "
+                f"(worst spectral radius {c.spectral_radius:.4f} at gain {c.worst_gain:.3g}{where}); these gains need at least "
+                f"{fmin} for the control and nav rates")
         parts.append(f"{rate:g} Hz, {loop}: rho {c.spectral_radius:.5f}, min {c.min_stable_rate_hz} Hz")
-        min_hz = c.min_stable_rate_hz or 0
+        if rate == nav_rate:  # the watchdog holds the nav stream to the nav rate's certificate (with its ranges)
+            min_hz = c.min_stable_rate_hz or 0
     return "; ".join(parts), min_hz
 
 

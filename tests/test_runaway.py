@@ -251,8 +251,12 @@ def _verdict(r) -> str | None:
         if ts is not None:  # failed safe: it must be a runaway, stopped within 3 s of going wrong
             if not r["reasons"][-1].startswith("runaway"):
                 return f"FAILSAFE: {r['reasons'][-1]}"
-            fast = np.flatnonzero(np.hypot(x[span, 4], x[span, 5]) > 1.0)  # beyond the envelope's v_max
-            wrong = min([t[span][i[0]] for i in (over, fast) if len(i)], default=ts)
+            # going wrong: past the goal, faster than the monitor allows (1.5 x the envelope's 1 m/s), or going away
+            # (0.25 m farther from the goal than its closest so far)
+            fast = np.flatnonzero(np.hypot(x[span, 4], x[span, 5]) > 1.5)
+            dist = np.linalg.norm(p - np.asarray(goal[:3]), axis=1)
+            away = np.flatnonzero(dist > np.minimum.accumulate(dist) + 0.25)
+            wrong = min([t[span][i[0]] for i in (over, fast, away) if len(i)], default=ts)
             if ts - wrong > 3.0:
                 return f"failed safe {ts - wrong:.1f} s after going wrong (at {wrong:.1f} s)"
             return None

@@ -548,8 +548,10 @@ def test_the_shipped_ardusub_sitl_controller_is_certified_as_it_says():
     path = ROOT / "configs" / "controller.ardusub_sitl_4dof.toml"
     cfg = load_daemon(path)
     c, v = cfg.controller, cfg.vehicle
+    # drag 0.5-2 and mass 0.8-1.25: several times identify's errors on that vehicle (drag 3.2 %, mass 3 %); the
+    # runaway monitor beyond (0.1-3 / 0.5-2 certifies only a 0.345 m/s reference: a 10 m goto in 30 s)
     assert (cfg.nav_rate_hz, c.nav_delay_s, c.plant_gain, c.drag_range, c.mass_range) == (50.0, 0.035, (0.5, 2.0),
-                                                                                          (0.1, 3.0), (0.5, 2.0))
+                                                                                          (0.5, 2.0), (0.8, 1.25))
     assert c.gains.drag_at == "reference" and v.name == "ardusub_sitl_4dof_identified"
     reach = reach_of(make_allocator(v.thrusters, dof=v.dof))
     speed = certified_speed(cfg.reference_model, SPEED_MARGIN)
