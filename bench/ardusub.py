@@ -47,15 +47,16 @@ class ArduSubChain:
 
     def __init__(self, tmp: Path, name: str, plant_args: tuple[str, ...] = (), bridge_overrides: dict | None = None,
                  daemon_overrides: dict | None = None, sim_overrides: dict | None = None, four_dof: bool = False,
-                 daemon_base: Path | None = None):
+                 daemon_base: Path | None = None, sim_base: Path | None = None, vehicle: Path | None = None):
         self.name, self.tmp, self.plant_args = name, Path(tmp), tuple(plant_args)
         self.four_dof = four_dof  # the BlueROV2 Heavy in 4 DOF (FOUR_DOF files), else the 3-DOF shipped files
         self.ctl, self.zp, self.bp, self.mp = free_port(), free_port(), free_port(), free_port()
-        # daemon_base: another controller file (e.g. one `phtrack tune` wrote), else the shipped one
+        # daemon_base: another controller file (e.g. one `phtrack tune` wrote), else the shipped one; sim_base and
+        # vehicle (the bridge's: the controller's vehicle file) another plant file and vehicle (ArduSub SITL's)
         daemon_base = daemon_base or ROOT / (FOUR_DOF["daemon"] if four_dof else "configs/controller.bluerov2.toml")
-        sim_base = ROOT / (FOUR_DOF["sim"] if four_dof else "configs/sim.bluerov2.toml")
+        sim_base = sim_base or ROOT / (FOUR_DOF["sim"] if four_dof else "configs/sim.bluerov2.toml")
         if four_dof:
-            bridge_overrides = {"bridge.vehicle": f'"{ROOT / FOUR_DOF["vehicle"]}"', **(bridge_overrides or {})}
+            bridge_overrides = {"bridge.vehicle": f'"{vehicle or ROOT / FOUR_DOF["vehicle"]}"', **(bridge_overrides or {})}
             sim_overrides = {"disturbance.current_on_s": str(FOUR_DOF_CURRENT_ON_S), **(sim_overrides or {})}
         self.daemon_cfg = configure(daemon_base, self.tmp, name, self.ctl, (self.zp, self.bp), **(daemon_overrides or {}))
         self.sim_cfg = configure(sim_base, self.tmp, name, self.zp, (self.ctl,), **(sim_overrides or {}))

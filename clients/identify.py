@@ -374,7 +374,7 @@ def identify(url: str, step_pwm: int, step_s: float, rc: RcMap, rate_hz: float =
                 data = relabel_with_vehicle_input(data, seen_rc, dof, rc)
             else:
                 say(f"  {name}: no RC_CHANNELS from the vehicle; the steps are timed by when they were sent (less exact on a busy machine)")
-            fits[name] = fit_dof(data[:, 0], data[:, 1], data[:, 2], offset=name == "heave")
+            fits[name] = fit_dof(data[:, 0], data[:, 1], data[:, 2], offset=True)
             f = fits[name]
             if not (f["m"] > 0.0 and all(np.isfinite([f["m"], f["d1"], f["d2"]]))):
                 raise IdentifyError(f"the {name} fit is not a vehicle (m {f['m']:.4g}, d1 {f['d1']:.4g}, d2 {f['d2']:.4g}): "
