@@ -39,7 +39,26 @@ speed (vertical: deeper than 1 m, not the fall through the surface), position RM
 |D - goal| over the move, RMS over the hold), the daemon's FAILSAFE (first time and reason, every mode and reason seen)
 and the share of ACTIVE status samples with a saturated DOF. A flight ends `hold_s` after the first 5 cm, `after_s`
 after a FAILSAFE, or at `timeout_s`; after a FAILSAFE, `setpoint arm` (HOLD where it is) before the next one.
-ArduSub GUIDED's figures from issue 22 are printed beside phtrack's.
+ArduSub GUIDED's figures from issue 22 are printed beside phtrack's. Every flight's samples (the measurement's, the
+daemon's nav as the bridge published it, the daemon's status) go to WORK/flightN-*.json; `report --recompute` measures
+them again. The SITL and the observer's receive thread run at SCHED_FIFO 10 (--fifo): at a load average of 8-13 (other
+tests on this 2-core host) the firmware at normal priority fell behind real time (its heartbeat lost for 3 s, telemetry
+at 39 Hz) and the daemon never had 50 Hz nav.
+
+Measured on this host (2026-12-21, `report` prints the tables; to 5 cm, overshoot):
+- before the fix (c434801, the BlueROV2 files): the diagonal ran away, ACTIVE, saturated 100 %, at 1.73 m/s on the real
+  SITL (92.5 m from the goal after 60 s, heading -8.9 deg for +90) and 1.71 m/s on the face (93.0 m); the L's first leg
+  reached 10 cm in 9.2 s at 1.92 m/s and kept going (29 m past after 24 s), the second never turned (-78.8 deg) and
+  flew on at 1.91 m/s. The dive arrived (17.3 s, 0.6 cm).
+- after it, the BlueROV2 files (7105cf6) on the real SITL: dive 17.0 s / 0.6 cm, 2 m 4.49 s / 0.3 cm, diagonal 16.7 s /
+  1.4 cm, L 13.8 s / 0.4 cm and 10.6 s / 1.6 cm, no FAILSAFE, never saturated (peak 0.84-0.87 m/s); the ArduSub SITL
+  files (7105cf6): 9.14 s / 0.8 cm, 2.87 s / 0.4 cm, 8.26 s / 1.3 cm, 6.98 s / 0.8 cm and 5.54 s / 1.1 cm; the face
+  with them 8.39, 2.83, 8.29, 6.96, 5.57 s. GUIDED (two runs): 8.69-8.82 s / 0.8-1.7 cm, 5.15-5.22 s / 8.5-8.6 cm,
+  14.8 s / 16 cm, 13.8 s / 17 cm and 9.5-9.55 s / 15 cm, staying within 5 cm only 6-10 s later (hold RMS 27-87 mm).
+- the face at its default SIM_NAV_DELAY_MS 35 does not agree with the firmware for the BlueROV2 files: heave (and
+  yaw) chatter at ~4 Hz on every arrival, and the runaway monitor's FAILSAFE "runaway: oscillating, 4 reversals in
+  0.3-1.3 s" 0.4-5 s into every flight; the real SITL never oscillated. With --face-param SIM_NAV_DELAY_MS=10 the face
+  agrees: 15.9 s, 4.50 s, 16.8 s.
 """
 
 from __future__ import annotations
@@ -251,6 +270,10 @@ class Rig:
                               "daemon_set": list(a.daemon_set), "fifo": a.fifo,
                               "face_param": list(a.face_param) if self.target == "face" else [],
                               "measured_from": self.measured_from(), "flights": []}
+        if self.target != "guided":
+            self.results["file_versions"] = {rel: _file_version(self.root, rel) for rel in (a.controller, a.bridge)}
+        if self.target == "face":
+            self.results["file_versions"][a.sim] = _file_version(a.face_root or self.root, a.sim)
 
     def measured_from(self) -> str:
         if self.target == "face" and self.a.measure == "truth":
@@ -616,6 +639,18 @@ def oscillation(nav: list, t_fs: float | None, window_s: float = 1.5) -> dict | 
     return out
 
 
+def _file_version(root: Path, rel: str | None) -> str | None:
+    """The last commit that changed `rel` in `root`, and "+ local changes" if it differs from it (files move under us)."""
+    if not rel:
+        return None
+    try:
+        last = subprocess.run(["git", "-C", str(root), "log", "-1", "--format=%h", "--", rel], capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--", rel], capture_output=True, text=True).stdout.strip()
+    except OSError:
+        return "?"
+    return (last or "untracked") + (" + local changes" if dirty else "")
+
+
 def _commit(root: Path) -> str:
     try:
         return subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
@@ -684,6 +719,8 @@ def _f(x, unit: str = "", scale: float = 1.0, digits: int = 3) -> str:
 def table(res: dict) -> str:
     who = "ArduSub GUIDED" if res["target"] == "guided" else f"phtrack ({res.get('controller')})"
     load = f"load average {res.get('loadavg_start')} at start, {res.get('loadavg_end')} at end"
+    if res.get("file_versions"):
+        who += " (files at " + ", ".join(f"{Path(k).name} {v}" for k, v in res["file_versions"].items()) + ")"
     lines = [f"### {res.get('label') or res['target']}: {who} on {'the face' if res['target'] == 'face' else 'the real SITL'} "
              f"@{res.get('commit')} ({res.get('root')}); measured from {res.get('measured_from')}"
              + (f"; face from {res['face_root']}" if res.get("face_root") else "")
