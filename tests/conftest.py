@@ -76,3 +76,23 @@ def paper4_params(paper4_vehicle, paper4_controller):
     from service.law import make_params
 
     return make_params(paper4_vehicle.model, paper4_controller.gains)
+
+
+# The fast tier (`pytest -m fast`, README): the tests of these modules, which start no process and open no bus,
+# but for those marked slow. For the edit-test loop; CI runs everything.
+PURE_MODULES = {
+    "test_ardusub_map", "test_bus", "test_closed_loop", "test_config", "test_config_fuzz", "test_core", "test_core_4dof",
+    "test_core_vehicle", "test_drag", "test_envelope", "test_law", "test_operator", "test_plant", "test_rc_map",
+    "test_readme", "test_runaway", "test_sitl_vehicle",
+}
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "fast: a pure test (no process, no bus) in the fast tier (pytest -m fast)")
+    config.addinivalue_line("markers", "slow: a pure test too long for the fast tier (seconds to minutes)")
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.module.__name__.rsplit(".", 1)[-1] in PURE_MODULES and item.get_closest_marker("slow") is None:
+            item.add_marker(pytest.mark.fast)

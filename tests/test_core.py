@@ -203,6 +203,7 @@ def _after_saturation(dcfg, cfg, antiwindup):
     return saturated, drift, north, still_saturated
 
 
+@pytest.mark.slow  # two 92 s runs, ~60 s
 def test_antiwindup_prevents_overshoot_after_long_saturation(dcfg, cfg):
     # the two 92 s runs (92 000 ticks each) side by side, one per core: pure and deterministic, so
     # where they run changes nothing

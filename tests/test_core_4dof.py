@@ -72,6 +72,7 @@ def _dive(dcfg, cfg, goal, seconds, x0):
     return log
 
 
+@pytest.mark.slow  # a 60 s dive at 1 kHz, ~19 s
 def test_a_buoyant_vehicle_dives_to_depth_and_holds_it(dcfg, cfg):
     """0.5 -> 5 m while moving 2 m north; after the transient the depth error is under 2 cm and
     the integral action carries the 20 N buoyancy (no steady-state error)."""

@@ -162,6 +162,7 @@ def _random_cases(n: int, seed: int) -> list:
     return cases
 
 
+@pytest.mark.slow  # 16 flights, ~30 s on two cores
 def test_the_distance_to_the_goal_eventually_decreases_or_the_daemon_failed_safe():
     """Random goals (translation and heading change together, any direction), a plant gain of 0.25x-8x (every
     thruster's force and limit that many times the file's: down to a quarter), mass 0.5x-2x and drag 0.1x-3x of the
@@ -274,6 +275,7 @@ def _verdict(r) -> str | None:
     return None
 
 
+@pytest.mark.slow  # 10 flights each, 7-30 s on two cores
 @pytest.mark.parametrize("vehicle", list(VEHICLES))
 def test_issue_22s_manoeuvres_arrive_or_fail_safe(vehicle):
     controller, sim, changes = VEHICLES[vehicle]
