@@ -245,7 +245,11 @@ def _enter(state: CoreState, event: str, now: float, nav: Nav | None, transition
     new, reason = step
     reason = why or reason
     transitions.append(modes.Transition(state.mode, new, event, reason, now))
-    s = replace(state, mode=new, reason=reason, transfer_from=state.last_tau, transfer_t0=now)
+    # every transition starts the runaway monitor's clocks afresh: a run of saturated ticks (or a fast spell) before a
+    # FAILSAFE must not count against the HOLD that recovers from it (a 12 s nav cut, saturated when it began, read
+    # as "saturated for 3 s" at the recovery's first tick)
+    s = replace(state, mode=new, reason=reason, transfer_from=state.last_tau, transfer_t0=now, saturated_run=0,
+                saturated_t0=math.inf, fast_t0=math.inf, away_t0=math.inf, swing=(), reversals=())
     if new == modes.HOLD and nav is not None:
         pose = nav.eta
         # From ACTIVE the reference carries on smoothly; otherwise it starts at the measured

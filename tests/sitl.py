@@ -183,8 +183,14 @@ class Observer:
             self._subs.append(self.session.declare_subscriber(self.keys.truth, on_truth))
 
     def mode_after(self, mode: str, t0: float, timeout: float) -> tuple[float, dict]:
-        return wait_for(lambda: next(((t, s) for t, s in list(self.status) if t >= t0 and s["mode"] == mode), None),
-                        timeout, f"mode {mode}")
+        try:
+            return wait_for(lambda: next(((t, s) for t, s in list(self.status) if t >= t0 and s["mode"] == mode), None),
+                            timeout, f"mode {mode}")
+        except AssertionError as e:  # say what it was doing instead
+            last = self.status[-1][1] if self.status else {}
+            seen = sorted({(s["mode"], s["reason"]) for t, s in list(self.status) if t >= t0})
+            raise AssertionError(f"{e}; modes since: {seen}; last: nav_rate_hz {last.get('nav_rate_hz')} (min "
+                                 f"{last.get('nav_rate_min_hz')}), nav_last_ms {last.get('nav_last_ms')}") from None
 
     def close(self):
         self.session.close()

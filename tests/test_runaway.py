@@ -211,10 +211,11 @@ VEHICLES = {
 L_LEG2_T = 30.0  # s: the L-path's second goto, after the first has arrived (ArduSub GUIDED: 13.3 s)
 
 
-def _manoeuvres(controller, sim, changes) -> list:
-    """(case, kind): the 8 gotos, the L-path, the dive; cases as fly_case takes them."""
+def _manoeuvres(controller, sim, changes, directions: int = 8) -> list:
+    """(case, kind): the gotos (8 directions, or the first 4: on a vehicle symmetric front-back and side-side the other
+    four mirror them, the same figures to the digit), the L-path, the dive; cases as fly_case takes them."""
     out = []
-    for k in range(8):
+    for k in range(directions):
         a = k * math.pi / 4
         goal = (10.0 * math.cos(a), 10.0 * math.sin(a), 10.0, math.radians(90.0))
         out.append(((controller, sim, (0.0, 0.0, 10.0, 0.0), [(0.5, goal)], 45.0, changes), f"goto {math.degrees(a):.0f} deg"))
@@ -279,7 +280,8 @@ def _verdict(r) -> str | None:
 @pytest.mark.parametrize("vehicle", list(VEHICLES))
 def test_issue_22s_manoeuvres_arrive_or_fail_safe(vehicle):
     controller, sim, changes = VEHICLES[vehicle]
-    flights = _manoeuvres(controller, sim, changes)
+    # SITL's vehicle: all 8 directions; the BlueROV2 file's variants: 4 (the file is symmetric: 180-315 deg mirror 0-135)
+    flights = _manoeuvres(controller, sim, changes, 8 if vehicle == "sitl" else 4)
     results = fly_all([c for c, _ in flights])
     bad = [(kind, why) for (_, kind), r in zip(flights, results) if (why := _verdict(r))]
     assert not bad, bad
@@ -292,3 +294,21 @@ def test_arming_at_the_surface_holds_at_the_envelopes_minimum_depth(bluerov2, si
     d_min = bluerov2.envelope.depth_min_m
     assert f.x[0, 2] < d_min and set(f.modes[1:]) == {modes.HOLD}
     assert abs(f.x[-1, 2] - d_min) < 0.01 and np.all(f.x[f.t > 10.0, 2] > d_min - 0.02), f.x[-1, 2]
+
+
+def test_a_failsafe_entered_saturated_does_not_trip_the_monitor_at_recovery(bluerov2):
+    """A nav cut that began while saturated (the Appendix gains' command grows fast in a gap): 12 s later nav is
+    back, the daemon recovers into HOLD, and that HOLD's first tick must not read the old run as 'saturated for 3 s'
+    (test_netcut's 12 s cut caught it)."""
+    core = make_core_config(bluerov2)
+    n = core.n
+    s = dataclasses.replace(initial_state(core), mode=modes.ACTIVE, reason="new setpoint", saturated_run=50,
+                            saturated_t0=0.0, goal=(1.0, 0.0, 5.0, 0.0))
+    stale = Nav(Envelope("t", 1, 0.0), (0.0, 0.0, 5.0, 0.0), (0.0,) * n)
+    s, _ = tick(s, Inputs(0.5, stale, Freshness(0.0, 0.0), None, 0.0, Freshness(), (), False, 50.0, None, None, 1), core)
+    assert s.mode == modes.FAILSAFE and s.reason == "navigation stale" and s.saturated_run == 0
+    back = Nav(Envelope("t", 2, 12.0), (0.0, 0.0, 5.0, 0.0), (0.0,) * n)
+    s, _ = tick(s, Inputs(13.0, back, Freshness(13.0, 12.0), None, 0.0, Freshness(), (), False, 50.0, None, None, 1), core)
+    assert s.mode == modes.HOLD, s.reason
+    s, _ = tick(s, Inputs(13.005, back, Freshness(13.005, 12.0), None, 0.0, Freshness(), (), False, 50.0, None, None, 1), core)
+    assert s.mode == modes.HOLD and not s.runaway, s.reason
