@@ -78,9 +78,12 @@ class Flight:
 
 
 def chain_for(sim: SimConfig, **changes) -> Chain:
-    """The chain of a plant file behind the face: its thruster lag, scales and surface (and `changes`)."""
+    """The chain of a plant file behind the face: its thruster lag, scales, surface and the face's nav delay (and `changes`)."""
+    from plant_sim.ardusub_face import parse_params
+
     base = dict(thruster_tau_s=sim.thruster_tau_s, mass_scale=sim.mass_scale, damping_scale=sim.damping_scale,
-                thrust_scale=sim.thrust_scale, surface=sim.surface)
+                thrust_scale=sim.thrust_scale, surface=sim.surface,
+                nav_delay_s=parse_params(sim.face_params)["SIM_NAV_DELAY_MS"] / 1000.0)  # the face's, as the file sets it
     return Chain(**{**base, **changes})
 
 

@@ -54,12 +54,13 @@ class SimConfig:
     realtime: RealtimeConfig  # the step thread's scheduling (real time only; lockstep has no clock)
     thrust_scale: float = 1.0  # delivered / commanded force of every thruster ([sim] thrust_scale)
     surface: Surface | None = None  # the water's surface at D = 0 (4 DOF, [sim] surface = true), else none
+    face_params: tuple[str, ...] = ()  # [face] params: the ArduSub face's NAME=VALUE defaults for this vehicle (--param overrides)
 
 
 def load_sim(path: str | Path) -> SimConfig:
     path = Path(path)
     doc = Section(path, "", read_toml(path))
-    doc.check_keys({"sim", "nav", "disturbance", "zenoh", "realtime"})
+    doc.check_keys({"sim", "nav", "disturbance", "zenoh", "realtime", "face"})
     s = doc.sub("sim")
     s.check_keys({"name", "vehicle", "step_hz", "command", "command_timeout_s", "thruster_tau_s", "mass_scale",
                   "damping_scale", "seed", "start", *OPTIONAL_SIM_KEYS})
@@ -133,7 +134,27 @@ def load_sim(path: str | Path) -> SimConfig:
         realtime=realtime_section(path, doc),
         thrust_scale=s.number("thrust_scale", *THRUST_SCALE_RANGE) if "thrust_scale" in s.table else 1.0,
         surface=surface,
+        face_params=_face_params(doc),
     )
+
+
+def _face_params(doc: Section) -> tuple[str, ...]:
+    """Optional [face] params = ["NAME=VALUE", ...]: what `phtrack sim --mavlink` starts its ArduSub face with for this
+    vehicle (ArduSub SITL's: its EKF's lag, not a BlueROV2's), each checked as --param checks it; --param overrides."""
+    if "face" not in doc.table:
+        return ()
+    f = doc.sub("face")
+    f.check_keys({"params"})
+    items = f.get("params")
+    if not isinstance(items, list) or not all(isinstance(i, str) for i in items):
+        raise f.error("params", f'must be a list of "NAME=VALUE" strings, got {items!r}')
+    from plant_sim.ardusub_face import parse_params  # the face's own names and ranges
+
+    try:
+        parse_params(items)
+    except ValueError as e:
+        raise f.error("params", str(e).replace("--param ", "")) from None
+    return tuple(items)
 
 
 OPTIONAL_SIM_KEYS = ("thrust_scale", "surface", "hull_height_m", "weight_in_air_n")

@@ -357,7 +357,8 @@ def main(config_path: str, lockstep: bool = False, mavlink: list[str] | str | No
         from plant_sim.ardusub_face import output_signs, parse_params
 
         try:
-            face_params = parse_params([*([f"SIM_PREARM_FAIL={prearm_failure}"] if prearm_failure else []), *(params or [])])
+            face_params = parse_params([*cfg.face_params, *([f"SIM_PREARM_FAIL={prearm_failure}"] if prearm_failure else []),
+                                        *(params or [])])
             output_signs(cfg.vehicle.thrusters)
         except ValueError as e:
             print(f"error: {e}", file=sys.stderr)

@@ -55,16 +55,17 @@ def _dist(f, goal) -> np.ndarray:
     return np.sqrt((f.x[:, 0] - goal[0]) ** 2 + (f.x[:, 1] - goal[1]) ** 2 + (f.x[:, 2] - goal[2]) ** 2)
 
 
-def test_the_papers_drag_term_never_settles_on_the_sitl_vehicle_without_the_monitor(bluerov2, sitl):
+def test_the_papers_drag_term_runs_wild_on_the_sitl_vehicle_without_the_monitor(bluerov2, sitl):
     """What issue 22 found: the BlueROV2 file's drag (141 u|u|) on a vehicle with 48 u|u| (in 10.5 kg): the measured
     drag term pushes along the motion above ~1 m/s. With the old anti-windup (the reference put at the vehicle) that
-    was a steady run at 1.7 m/s, 254 m past the goal on the real SITL (1.71 m/s, 41 m out after 40 s on this chain
-    at c434801). With the governor it circles the goal at up to 1.7 m/s, saturated, and never arrives."""
+    was a steady run at 1.7 m/s, 254 m past the goal on the real SITL (the face at c434801: 1.71 m/s, 93 m out after
+    60 s). With the governor it is no longer a latch, but still wild: near 2 m/s (the envelope's 1 m/s), saturated a
+    quarter of the time and metres off the goal 10 s after the goto, with the face's 10 ms nav delay (0.7 m off after
+    40 s at 35 ms)."""
     f = fly(_with(bluerov2, "measured", runaway=False), sitl.vehicle, chain_for(sitl, step_hz=500.0), (0, 0, 10, 0),
-            [(1.0, DIAGONAL)], 40.0)
-    late = f.t > 20.0
-    assert _speed(f)[late].max() > 1.3 and f.saturated[late].mean() > 0.3
-    assert _dist(f, DIAGONAL)[late].max() > 0.5 and {m for t, m in zip(f.t, f.modes) if t > 1.5} == {modes.ACTIVE}
+            [(1.0, DIAGONAL)], 20.0)
+    assert _speed(f).max() > 1.5 and f.saturated.mean() > 0.2
+    assert _dist(f, DIAGONAL)[f.t > 10.0].max() > 2.0 and {m for t, m in zip(f.t, f.modes) if t > 1.5} == {modes.ACTIVE}
 
 
 def test_the_monitor_stops_it_within_3_s(bluerov2, sitl):
